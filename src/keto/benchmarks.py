@@ -1,0 +1,38 @@
+"""Speed benchmarks that print figures (never timed unit tests).
+
+``keto bench`` runs episodes in one process pinned to one core and splits the wall time of an
+episode into physics stepping, rendering, inverse kinematics (planning) and the rest.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+from typing import Any
+
+import numpy as np
+
+from keto.evaluation import EvalConfig, Runner, write_json
+
+__all__ = ["episode_benchmark", "write_json"]
+
+
+def episode_benchmark(task: str, policy: str, tools: str, episodes: int) -> dict[str, Any]:
+    """Mean wall time per episode and its split, on one core."""
+    if hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
+    config = EvalConfig(task=task, policy=policy, tools=tools, episodes=episodes)
+    config.validate()
+    runner = Runner(config)
+    runner.episode(0)  # warm caches (part meshes, kinematics client) outside the measurement
+    records = [runner.episode(i) for i in range(episodes)]
+    seconds = np.array([r["seconds"] for r in records])
+    split = {k: float(np.mean([r["timings"].get(k, 0.0) for r in records])) for k in ("physics", "render", "ik", "cloud")}
+    split["other"] = float(seconds.mean() - sum(split.values()))
+    lines = [f"{task} / {policy} / {tools}: {episodes} episodes on one core ({platform.processor() or platform.machine()})",
+             f"  per episode: mean {seconds.mean():.3f} s, median {np.median(seconds):.3f} s, max {seconds.max():.3f} s",
+             "  split: " + ", ".join(f"{k} {v * 1000:.0f} ms ({100 * v / seconds.mean():.0f}%)" for k, v in split.items()),
+             f"  successes {sum(r['success'] for r in records)}/{episodes}"]
+    return {"task": task, "policy": policy, "tools": tools, "episodes": episodes,
+            "mean_seconds": float(seconds.mean()), "median_seconds": float(np.median(seconds)),
+            "max_seconds": float(seconds.max()), "split_seconds": split, "lines": lines}

@@ -1,0 +1,213 @@
+"""Running episodes: one at a time, or many across worker processes, with a JSON result.
+
+Episode ``i`` of a run with seed ``S`` uses env seed ``S + i`` and tool ``i mod len(tools)``,
+so any single episode can be replayed alone (:func:`run_episode`) and gives the same record,
+bit for bit, in any process. The policy draws from its own generator, derived from the same
+episode seed, so a policy's randomness never shifts the world's.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from keto import __version__
+from keto.errors import KetoError
+from keto.stats import wilson_interval
+
+MEASUREMENTS = ("peg_driven", "moved", "sideways", "slip", "detail")
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """What to evaluate.
+
+    Args:
+        task: task name.
+        policy: policy name.
+        tools: tool spec (built-in set such as ``test/hammer`` or a folder).
+        episodes: number of episodes.
+        seed: seed of episode 0; episode i uses ``seed + i``.
+        workers: worker processes (1 runs in this process).
+        layout: ``fixed`` or ``random``.
+    """
+
+    task: str = "hammer"
+    policy: str = "oracle"
+    tools: str = "test/hammer"
+    episodes: int = 100
+    seed: int = 0
+    workers: int = 1
+    layout: str = "fixed"
+
+    def validate(self) -> None:
+        from keto.policies import POLICIES
+        from keto.tasks import LAYOUTS, TASKS
+
+        if self.task not in TASKS:
+            raise KetoError(f"unknown task {self.task!r} (expected one of {', '.join(TASKS)})")
+        if self.policy not in POLICIES:
+            raise KetoError(f"unknown policy {self.policy!r} (expected one of {', '.join(POLICIES)})")
+        if self.layout not in LAYOUTS:
+            raise KetoError(f"unknown layout {self.layout!r} (expected one of {', '.join(LAYOUTS)})")
+        if self.episodes < 1:
+            raise KetoError(f"--episodes must be at least 1, got {self.episodes}")
+        if self.workers < 1:
+            raise KetoError(f"--workers must be at least 1, got {self.workers}")
+        if self.seed < 0:
+            raise KetoError(f"--seed must be non-negative, got {self.seed}")
+
+
+def policy_rng(seed: int) -> np.random.Generator:
+    """The policy's generator for the episode with env seed ``seed``."""
+    return np.random.Generator(np.random.PCG64(np.random.SeedSequence(seed, spawn_key=(1,))))
+
+
+class Runner:
+    """An env and a policy, reused across episodes (the world is rebuilt at every reset)."""
+
+    def __init__(self, config: EvalConfig) -> None:
+        from keto.env import KetoEnv
+        from keto.policies import make_policy
+
+        self.config = config
+        self.env = KetoEnv(config.task, config.tools, layout=config.layout)
+        self.policy = make_policy(config.policy, config.task)
+        if self.policy.privileged and not all(t.labelled for t in self.env.tools):
+            unlabelled = next(t.name for t in self.env.tools if not t.labelled)
+            raise KetoError(f"the {config.policy} policy needs tools with labelled parts; {unlabelled!r} has none")
+
+    def episode(self, index: int) -> dict[str, Any]:
+        cfg = self.config
+        seed = cfg.seed + index
+        start = time.perf_counter()
+        env = self.env
+        obs, info = env.reset(seed=seed, options={"tool_index": index % len(env.tools)})
+        try:
+            action = self.policy.act(obs, policy_rng(seed), env.privileged() if self.policy.privileged else None)
+            _, _, _, _, outcome = env.step(action)
+        except KetoError:
+            raise
+        except Exception as err:  # a mishap in one episode must not end the run
+            outcome = {"success": False, "grasped": False, "failure": "error",
+                       "detail": f"{type(err).__name__}: {err}"}
+        record: dict[str, Any] = {"episode": index, "seed": seed, "tool": info["tool"],
+                                  "success": bool(outcome["success"]), "grasped": bool(outcome["grasped"]),
+                                  "failure": outcome["failure"]}
+        for key in MEASUREMENTS:
+            if key in outcome:
+                record[key] = _plain(outcome[key])
+        record["seconds"] = time.perf_counter() - start
+        record["timings"] = {k: float(v) for k, v in env.sim.timings.items()}
+        return record
+
+
+def run_episode(config: EvalConfig, index: int) -> dict[str, Any]:
+    """Replay episode ``index`` of a run alone."""
+    return Runner(config).episode(index)
+
+
+_WORKER: Runner | None = None
+
+
+def _init_worker(config: EvalConfig) -> None:
+    global _WORKER
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    _WORKER = Runner(config)
+
+
+def _worker_episode(index: int) -> dict[str, Any]:
+    assert _WORKER is not None
+    return _WORKER.episode(index)
+
+
+def run(config: EvalConfig, progress: bool = True) -> dict[str, Any]:
+    """Run every episode of ``config`` and return the result (see :func:`summarise`)."""
+    config.validate()
+    runner = Runner(config)  # fails fast on a bad tool spec or policy before any worker starts
+    indices = range(config.episodes)
+    bar = _progress(config, progress)
+    records: list[dict[str, Any]] = []
+    start = time.perf_counter()
+    if config.workers == 1:
+        for i in indices:
+            records.append(runner.episode(i))
+            bar.update(1)
+            bar.set_postfix(success=f"{sum(r['success'] for r in records)}/{len(records)}")
+    else:
+        ctx = mp.get_context("spawn")
+        with ctx.Pool(config.workers, initializer=_init_worker, initargs=(config,)) as pool:
+            for record in pool.imap(_worker_episode, indices, chunksize=1):
+                records.append(record)
+                bar.update(1)
+                bar.set_postfix(success=f"{sum(r['success'] for r in records)}/{len(records)}")
+    bar.close()
+    wall = time.perf_counter() - start
+    return summarise(config, records, wall)
+
+
+def summarise(config: EvalConfig, records: list[dict[str, Any]], wall: float) -> dict[str, Any]:
+    """The result document: totals, the Wilson interval, grasp rate, speed and every record."""
+    n = len(records)
+    successes = sum(r["success"] for r in records)
+    grasped = sum(r["grasped"] for r in records)
+    lo, hi = wilson_interval(successes, n)
+    failures: dict[str, int] = {}
+    for r in records:
+        if r["failure"] is not None:
+            failures[r["failure"]] = failures.get(r["failure"], 0) + 1
+    timing_keys = sorted({k for r in records for k in r.get("timings", {})})
+    mean_timings = {k: float(np.mean([r.get("timings", {}).get(k, 0.0) for r in records])) for k in timing_keys}
+    return {
+        "keto_version": __version__,
+        "config": asdict(config),
+        "task": config.task, "policy": config.policy, "tools": config.tools, "layout": config.layout,
+        "episodes": n, "seed": config.seed, "workers": config.workers,
+        "successes": successes, "success_rate": successes / n if n else 0.0, "ci95": [lo, hi],
+        "grasp_success_rate": grasped / n if n else 0.0,
+        "success_given_grasp": successes / grasped if grasped else 0.0,
+        "failures": failures,
+        "wall_seconds": wall, "episodes_per_second": n / wall if wall > 0 else 0.0,
+        "mean_episode_seconds": float(np.mean([r["seconds"] for r in records])) if records else 0.0,
+        "mean_timings": mean_timings,
+        "records": records,
+    }
+
+
+def one_line(result: dict[str, Any]) -> str:
+    lo, hi = result["ci95"]
+    return (f"{result['task']} / {result['policy']} / {result['tools']}: {result['successes']}/{result['episodes']} "
+            f"succeeded = {100 * result['success_rate']:.1f}% (95% CI {100 * lo:.1f}-{100 * hi:.1f}%), "
+            f"grasp {100 * result['grasp_success_rate']:.1f}%, {result['episodes_per_second']:.2f} episodes/s")
+
+
+def write_json(result: dict[str, Any], path: Path) -> None:
+    """Write atomically: a crash mid-write never leaves a half file in place of a good one."""
+    path = Path(path)
+    tmp = path.with_name(path.name + f".{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(result, indent=2, default=_plain) + "\n")
+    os.replace(tmp, path)
+
+
+def _plain(value: Any) -> Any:
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, (np.floating, np.integer, np.bool_)):
+        return value.item()
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    return value
+
+
+def _progress(config: EvalConfig, enabled: bool):
+    from tqdm import tqdm
+
+    return tqdm(total=config.episodes, desc=f"{config.task}/{config.policy}", unit="ep", disable=not enabled,
+                dynamic_ncols=True, leave=False)
