@@ -38,7 +38,7 @@ TABLE_TOP = 0.0
 SPAWN_CENTRE = np.array([0.45, -0.22])
 SPAWN_JITTER = 0.03
 MIN_PIXELS = 100
-GRASP_APPROACH = 0.10  # the hand starts this far above the grasp
+GRASP_APPROACH = 0.06  # the hand starts this far above the grasp
 LIFT_HEIGHT = 0.16
 FINAL_LIFT = 0.05
 #: every value ``failure`` can take in an episode record
@@ -212,21 +212,23 @@ class KetoEnv(gym.Env):
             robot.reset_to(grasp + np.array([0.0, 0.0, GRASP_APPROACH]), grasp_yaw, turn=turn,
                            end_position=np.append(final_xy, grasp[2]))
             descend = robot.plan([Waypoint(grasp, grasp_yaw, 0.25)])
-            lift = robot.plan([Waypoint(lifted, grasp_yaw, 0.3)])
-            motion = robot.plan(task.waypoints(final_xy, final_yaw, grasp_height))
+            lift = robot.plan([Waypoint(lifted, grasp_yaw, 0.4)])
+            *approach_path, stroke_path = task.waypoints(final_xy, final_yaw, grasp_height)
+            approach = robot.plan(approach_path)
+            stroke = robot.plan([stroke_path])
             end_pos, _ = robot.pose_command
             back = end_pos - task.withdraw * task.frame.direction()
-            retreat = robot.plan([Waypoint(back, grasp_yaw + turn, 0.2),
-                                  Waypoint(back + np.array([0.0, 0.0, FINAL_LIFT]), grasp_yaw + turn, 0.2)])
+            retreat = robot.plan([Waypoint(back, grasp_yaw + turn, 0.3),
+                                  Waypoint(back + np.array([0.0, 0.0, FINAL_LIFT]), grasp_yaw + turn, 0.3)])
         except PlanningError as err:
             out["failure"] = err.reason
             out["detail"] = str(err)
             return
         sim = self.sim
         robot.follow(descend)
-        robot.gripper(closed=True, steps=60)
+        robot.gripper(closed=True, steps=48)  # the fingers close at 0.2 m/s: 4 cm in 0.2 s
         robot.follow(lift)
-        sim.step(24)
+        sim.step(12)
         out["grasped"] = self._held()
         if not out["grasped"]:
             out["failure"] = "grasp_failed"
@@ -235,10 +237,14 @@ class KetoEnv(gym.Env):
         task.start_action()
         sim.step_callbacks.append(task.on_step)
         out["acted"] = True
-        robot.follow(motion)
-        sim.step(60)  # let the objects come to rest before leaving
+        robot.follow(approach)
+        # the task's physics settings (the peg's stick-slip needs 200 solver iterations) only
+        # while the tool acts: they cost 3x per step
+        sim.configure(task.timestep, task.solver_iterations)
+        robot.follow(stroke)
+        sim.step(30)  # let the objects come to rest before leaving
         robot.follow(retreat)
-        sim.step(24)
+        sim.step(12)
         sim.step_callbacks.remove(task.on_step)
         out["held"] = self._held()
         moved = self._tool_in_hand()

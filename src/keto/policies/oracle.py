@@ -16,7 +16,8 @@ Per task (d is the handle axis pointing toward the head, a the handle axis):
   behind it as the other parts allow, so the handle reaches into the tunnel while the hand stays
   out; effect along the handle toward that end.
 * **pull**: function point on the inner face of the head on its longer side, just beside the
-  handle, so the object sits in the hook; grasp far from the head; effect back along the handle.
+  handle, so the object sits in the hook; grasp near the centre of mass; effect back along the
+  handle.
 """
 
 from __future__ import annotations
@@ -110,8 +111,7 @@ class OraclePolicy(KeypointPolicy):
         if len(band) == 0:
             band = head
         inner = float(np.min(d * g.along(band))) * d
-        clear = g.clear_grasps()
-        s = min(clear, key=lambda v: d * v) if clear else g.grasp_near(-d * g.length / 2)
+        s = g.grasp_near(g.com_along)
         return g.keypoints(s, g.point(inner, offset), -d * g.axis)
 
 

@@ -48,6 +48,7 @@ class Sim:
         self.step_callbacks: list[Callable[[], None]] = []
         self.steps = 0
         self.timings: dict[str, float] = defaultdict(float)
+        self.base_settings = (timestep, solver_iterations)
         self.reset()
 
     # -- world lifetime -------------------------------------------------------------------------
@@ -56,7 +57,7 @@ class Sim:
         p.resetSimulation(physicsClientId=self.client)
         p.setAdditionalSearchPath(DATA_PATH, physicsClientId=self.client)
         p.setGravity(0, 0, -9.81, physicsClientId=self.client)
-        self.configure(self.timestep, self.solver_iterations)
+        self.configure(*self.base_settings)
         self.bodies.clear()
         self.step_callbacks.clear()
         self.steps = 0

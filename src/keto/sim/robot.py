@@ -33,6 +33,8 @@ HOME = np.array([1.2, -0.2, 0.0, -2.2, 0.0, 2.0, 0.8])
 IK_TOLERANCE = 0.005  # m
 IK_ANGLE_TOLERANCE = np.deg2rad(5)
 CONTROL_STEPS = 4  # physics steps per control point (60 Hz at dt = 1/240)
+IK_STRIDE = 2  # control points per IK solve
+IK_PASSES = 6  # IK restarts at most; most poses converge in one
 
 
 class PlanningError(RuntimeError):
@@ -79,7 +81,7 @@ class Kinematics:
         """Joint angles for the grasp frame, seeded at ``seed``; returns (q, position error, angle error)."""
         self.set(seed)
         q = np.array(seed, dtype=float)
-        for _ in range(3):  # a few restarts from the last answer sharpen it near the workspace edge
+        for _ in range(IK_PASSES):  # restarts from the last answer sharpen it near the workspace edge
             sol = p.calculateInverseKinematics(
                 self.robot, GRASP_LINK, list(position), list(quaternion),
                 lowerLimits=list(LOWER) + [0, 0], upperLimits=list(UPPER) + [0.04, 0.04],
@@ -248,10 +250,17 @@ class Panda:
             # the wrist turns at most ~1.5 rad/s; distance alone would let it spin in one step
             duration = max(np.linalg.norm(goal - pos) / wp.speed, abs(dyaw) / 1.5, dt)
             count = int(np.ceil(duration / dt))
+            # IK at every other control point; the points between are joint-space midpoints,
+            # which stay within a fraction of a millimetre of the line at these speeds
+            previous, last = seed, 0
             for k in range(1, count + 1):
+                if k % IK_STRIDE and k != count:
+                    continue
                 s = k / count
                 seed = self.solve(pos + s * (goal - pos), yaw + s * dyaw, seed)
+                targets.extend(previous + (seed - previous) * (j - last) / (k - last) for j in range(last + 1, k))
                 targets.append(seed)
+                previous, last = seed, k
             pos, yaw = goal, yaw + dyaw
         self.pose_command = (pos, yaw)
         self.q_planned = seed.copy()

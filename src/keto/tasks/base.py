@@ -53,6 +53,7 @@ class Task(ABC):
     tool_height: float = 0.01
     #: how far the tool backs out along the force direction before the final lift
     withdraw: float = 0.0
+    #: physics settings while the tool acts (the world runs at PyBullet's defaults before that)
     timestep: float = 1 / 240
     solver_iterations: int = 50
 
@@ -73,7 +74,6 @@ class Task(ABC):
             origin = origin + rng.uniform(-0.02, 0.02, 2)
             yaw = yaw + rng.uniform(-1, 1) * np.deg2rad(10)
         self.frame = Frame(origin, yaw)
-        sim.configure(self.timestep, self.solver_iterations)
         self.load_scene(sim)
 
     @abstractmethod
@@ -101,6 +101,8 @@ class Task(ABC):
     def waypoints(self, final_xy: np.ndarray, final_yaw: float, grasp_height: float) -> list[Waypoint]:
         """The motion template from the carried tool to the end of the action.
 
+        The last waypoint is the acting stroke; the ones before it are the approach.
+
         Args:
             final_xy: x_T, where the grasp point is when the function point is on the target.
             final_yaw: theta_T, the gripper heading there.
@@ -112,8 +114,8 @@ class Task(ABC):
         pre = np.append(final_xy, 0.0) + start * direction
         post = np.append(final_xy, 0.0) + end * direction
         return [
-            Waypoint(np.array([pre[0], pre[1], CARRY_HEIGHT]), final_yaw, 0.4),
-            Waypoint(np.array([pre[0], pre[1], z]), final_yaw, 0.2),
+            Waypoint(np.array([pre[0], pre[1], CARRY_HEIGHT]), final_yaw, 0.6),
+            Waypoint(np.array([pre[0], pre[1], z]), final_yaw, 0.35),
             Waypoint(np.array([post[0], post[1], z]), final_yaw, speed),
         ]
 

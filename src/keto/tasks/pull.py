@@ -37,8 +37,8 @@ class Pull(Task):
         self._start = np.array(self.sim.pose("object")[0])
 
     def stroke(self) -> tuple[float, float, float]:
-        # land 4 cm beyond the object, then pull back 29 cm
-        return -0.04, 0.25, 0.12
+        # land 4 cm beyond the object, then pull back 28 cm (the object follows for 24 cm)
+        return -0.04, 0.24, 0.12
 
     def evaluate(self) -> dict:
         start = getattr(self, "_start", None)

@@ -29,6 +29,7 @@ from typing import TypeVar
 import numpy as np
 import trimesh
 
+from keto.cache import cache_dir
 from keto.errors import KetoError
 from keto.tools.export import MANIFEST_NAME, load_exported, read_manifest, write_obj
 from keto.tools.model import Part, Tool
@@ -117,16 +118,6 @@ def load_urdf(path: Path) -> Tool:
 
 # --------------------------------------------------------------------------------------------- meshes
 
-def cache_dir() -> Path:
-    """Where V-HACD results are cached: ``$KETO_CACHE_DIR/vhacd`` (default ``~/.cache/keto/vhacd``).
-
-    ``KETO_CACHE_DIR`` is the root of all of keto's rebuildable files (the simulator keeps its
-    meshes in a sibling folder), so one variable moves or isolates the whole cache.
-    """
-    root = os.environ.get("KETO_CACHE_DIR")
-    return (Path(root) if root else Path.home() / ".cache" / "keto") / "vhacd"
-
-
 @contextmanager
 def _stdout_silenced() -> Iterator[None]:
     """Send file descriptor 1 to /dev/null: V-HACD prints progress from C, past sys.stdout."""
@@ -208,7 +199,7 @@ def _hull(points: np.ndarray) -> trimesh.Trimesh | None:
 
 def _vhacd(mesh: trimesh.Trimesh, digest: str, path: Path) -> list[np.ndarray]:
     """Convex pieces (vertex arrays) of a mesh, from the cache or from a fresh V-HACD run."""
-    cache = cache_dir() / f"{digest}.obj"
+    cache = cache_dir("vhacd") / f"{digest}.obj"
     if cache.is_file():
         try:
             pieces = read_obj_objects(cache)
@@ -216,7 +207,7 @@ def _vhacd(mesh: trimesh.Trimesh, digest: str, path: Path) -> list[np.ndarray]:
                 return pieces
         except (OSError, ValueError):
             pass  # a damaged cache entry: decompose again and overwrite it
-    import pybullet  # imported here: it prints its build time on import
+    from keto.sim.pybullet import p as pybullet  # imported here: the simulator is only needed for V-HACD
 
     with tempfile.TemporaryDirectory(prefix="keto-vhacd-") as tmp:
         source, result, log = Path(tmp, "in.obj"), Path(tmp, "out.obj"), Path(tmp, "log.txt")
