@@ -19,13 +19,19 @@ __all__ = ["episode_benchmark", "write_json"]
 
 def episode_benchmark(task: str, policy: str, tools: str, episodes: int) -> dict[str, Any]:
     """Mean wall time per episode and its split, on one core."""
-    if hasattr(os, "sched_setaffinity"):
-        os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
     config = EvalConfig(task=task, policy=policy, tools=tools, episodes=episodes)
     config.validate()
-    runner = Runner(config)
-    runner.episode(0)  # warm caches (part meshes, kinematics client) outside the measurement
-    records = [runner.episode(i) for i in range(episodes)]
+    pinned = hasattr(os, "sched_setaffinity")
+    if pinned:
+        cores = os.sched_getaffinity(0)
+        os.sched_setaffinity(0, {sorted(cores)[0]})
+    try:
+        runner = Runner(config)
+        runner.episode(0)  # warm caches (part meshes, kinematics client) outside the measurement
+        records = [runner.episode(i) for i in range(episodes)]
+    finally:
+        if pinned:
+            os.sched_setaffinity(0, cores)
     seconds = np.array([r["seconds"] for r in records])
     split = {k: float(np.mean([r["timings"].get(k, 0.0) for r in records])) for k in ("physics", "render", "ik", "cloud")}
     split["other"] = float(seconds.mean() - sum(split.values()))

@@ -17,7 +17,8 @@ from keto.errors import KetoError
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> None:  # one line, not argparse's usage block
-        raise KetoError(f"{self.prog}: {message}")
+        prog = self.prog.removeprefix("keto").strip()
+        raise KetoError(f"{prog}: {message}" if prog else message)
 
 
 def _positive(name: str):

@@ -42,8 +42,8 @@ GRASP_APPROACH = 0.06  # the hand starts this far above the grasp
 LIFT_HEIGHT = 0.16
 FINAL_LIFT = 0.05
 #: every value ``failure`` can take in an episode record
-FAILURES = ("invalid_action", "spawn_failed", "ik_unreachable", "grasp_failed", "collision", "tool_dropped",
-            "task_failed")
+FAILURES = ("no_action", "invalid_action", "spawn_failed", "ik_unreachable", "grasp_failed", "collision",
+            "tool_dropped", "task_failed", "error")
 ACTION_LOW = np.array([0.0, -0.7, -0.05, -2 * np.pi, -0.2, -0.9, -2 * np.pi], dtype=np.float32)
 ACTION_HIGH = np.array([1.0, 0.7, 0.2, 2 * np.pi, 1.2, 0.9, 2 * np.pi], dtype=np.float32)
 
@@ -109,7 +109,7 @@ class KetoEnv(gym.Env):
                        visual=self.visual, color=(0.85, 0.85, 0.8, 1))
         self.robot = Panda(sim, visual=self.visual)
         self.task.build(sim, rng)
-        self._outcome = {"failure": None, "grasped": False, "held": False}
+        self._outcome = {"failure": None, "grasped": False, "held": False, "stepped": False}
         position = np.append(SPAWN_CENTRE + rng.uniform(-SPAWN_JITTER, SPAWN_JITTER, 2), TABLE_TOP + 0.003)
         yaw = float(rng.uniform(-np.pi, np.pi))
         body = spawn_tool(sim, self.tool, position, yaw, visual=True)
@@ -158,6 +158,8 @@ class KetoEnv(gym.Env):
         out = dict(self._outcome)
         task = self.task.evaluate() if out.get("acted") else {"goal": False}
         failure = out["failure"] or task.get("failure")
+        if failure is None and not out.pop("stepped", False):
+            failure = "no_action"
         if failure is None and not out["held"]:
             failure = "tool_dropped"
         if failure is None and not task["goal"]:
@@ -166,6 +168,7 @@ class KetoEnv(gym.Env):
         out["failure"] = failure
         out["success"] = bool(failure is None and task["goal"] and out["held"])
         out.pop("acted", None)
+        out.pop("stepped", None)
         return out
 
     # -- internals ------------------------------------------------------------------------------------
@@ -197,6 +200,7 @@ class KetoEnv(gym.Env):
 
     def _act(self, action: np.ndarray) -> None:
         out = self._outcome
+        out["stepped"] = True
         if out["failure"] is not None:
             return
         if action.shape != (7,) or not np.all(np.isfinite(action)):

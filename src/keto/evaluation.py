@@ -20,6 +20,7 @@ import numpy as np
 
 from keto import __version__
 from keto.errors import KetoError
+from keto.policies.base import KeypointPolicy
 from keto.stats import wilson_interval
 
 MEASUREMENTS = ("peg_driven", "moved", "sideways", "slip", "detail")
@@ -84,14 +85,24 @@ class Runner:
             unlabelled = next(t.name for t in self.env.tools if not t.labelled)
             raise KetoError(f"the {config.policy} policy needs tools with labelled parts; {unlabelled!r} has none")
 
-    def episode(self, index: int) -> dict[str, Any]:
+    def episode(self, index: int, keep_data: bool = False) -> dict[str, Any]:
+        """Run episode ``index``; with ``keep_data`` the record also holds the observation,
+        the keypoints (for keypoint policies) and the action, as numpy arrays."""
         cfg = self.config
         seed = cfg.seed + index
         start = time.perf_counter()
         env = self.env
         obs, info = env.reset(seed=seed, options={"tool_index": index % len(env.tools)})
+        keypoints = None
+        action = np.full(7, np.nan)
         try:
-            action = self.policy.act(obs, policy_rng(seed), env.privileged() if self.policy.privileged else None)
+            privileged = env.privileged() if self.policy.privileged else None
+            rng = policy_rng(seed)
+            if isinstance(self.policy, KeypointPolicy):
+                keypoints = self.policy.keypoints(obs, rng, privileged)
+                action = self.policy.action_for(keypoints, obs)
+            else:
+                action = self.policy.act(obs, rng, privileged)
             _, _, _, _, outcome = env.step(action)
         except KetoError:
             raise
@@ -106,6 +117,15 @@ class Runner:
                 record[key] = _plain(outcome[key])
         record["seconds"] = time.perf_counter() - start
         record["timings"] = {k: float(v) for k, v in env.sim.timings.items()}
+        if keep_data:
+            record["points"] = obs["points"]
+            record["target"] = obs["target"]
+            record["receiver"] = obs["receiver"]
+            record["action"] = np.asarray(action, dtype=np.float64)
+            record["keypoints"] = keypoints.as_array() if keypoints is not None else np.full((3, 3), np.nan)
+            record["grasp_yaw"] = keypoints.grasp_yaw if keypoints is not None else float(action[3])
+            record["policy"] = self.policy.name
+            record["policy_version"] = self.policy.version
         return record
 
 

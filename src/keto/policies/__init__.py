@@ -1,14 +1,15 @@
-"""Policies: noop, random and the privileged oracle (more arrive with the learned models)."""
+"""Policies: noop, random, the handcrafted heuristic and the privileged oracle."""
 
 from __future__ import annotations
 
 from keto.errors import KetoError
 from keto.policies.base import KeypointPolicy, Policy
+from keto.policies.heuristic import HeuristicPolicy
 from keto.policies.noop import NoopPolicy
 from keto.policies.oracle import OraclePolicy
 from keto.policies.random import RandomPolicy
 
-POLICIES = ("noop", "random", "oracle")
+POLICIES = ("noop", "random", "heuristic", "oracle")
 
 
 def make_policy(name: str, task: str) -> Policy:
@@ -17,9 +18,11 @@ def make_policy(name: str, task: str) -> Policy:
         return NoopPolicy()
     if name == "random":
         return RandomPolicy()
+    if name == "heuristic":
+        return HeuristicPolicy(task)
     if name == "oracle":
         return OraclePolicy(task)
     raise KetoError(f"unknown policy {name!r} (expected one of {', '.join(POLICIES)})")
 
 
-__all__ = ["POLICIES", "KeypointPolicy", "NoopPolicy", "OraclePolicy", "Policy", "RandomPolicy", "make_policy"]
+__all__ = ["POLICIES", "HeuristicPolicy", "KeypointPolicy", "NoopPolicy", "OraclePolicy", "Policy", "RandomPolicy", "make_policy"]

@@ -38,5 +38,8 @@ class KeypointPolicy(Policy):
         """Grasp, function and effect points for this observation."""
 
     def act(self, obs, rng, privileged=None) -> np.ndarray:
-        kp = self.keypoints(obs, rng, privileged)
+        return self.action_for(self.keypoints(obs, rng, privileged), obs)
+
+    def action_for(self, kp: Keypoints, obs: dict[str, np.ndarray]) -> np.ndarray:
+        """The action that executes keypoints ``kp`` for this observation's task keypoints."""
         return keypoints_to_action(kp, obs["target"].astype(np.float64), obs["receiver"].astype(np.float64))

@@ -229,6 +229,9 @@ def _vhacd(mesh: trimesh.Trimesh, digest: str, path: Path) -> list[np.ndarray]:
 def _read_mesh(path: Path) -> trimesh.Trimesh:
     try:
         mesh = trimesh.load(path, force="mesh", process=False)
+    except (ImportError, UnicodeDecodeError):
+        # trimesh reaches for an optional text-encoding detector on bytes it cannot decode
+        raise KetoError(f"{path}: not a readable {path.suffix.lstrip('.').upper()} mesh (undecodable bytes)") from None
     except Exception as err:
         raise KetoError(f"{path}: cannot read the mesh ({_first_line(err)})") from None
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.vertices) == 0 or len(mesh.faces) == 0:

@@ -1,0 +1,34 @@
+# Developer entry points. The virtual environment lives in .venv; nothing is installed globally.
+#   make test    install (first time, or after pyproject.toml changes) and run the test suite
+#   make demo    a small real run of the oracle on hammer, push and reach; results in out/
+#   make bench   time episodes per task (one core) and print where the time goes
+
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: venv install test demo bench
+
+venv install: $(STAMP)
+
+# the stamp is rebuilt when the dependencies change; an editable install picks up source edits by itself
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	$(BIN)/pip install -q -e ".[test]"
+	touch $@
+
+test: $(STAMP)
+	$(BIN)/pytest -q
+
+demo: $(STAMP)
+	mkdir -p out
+	$(BIN)/keto evaluate --task hammer --policy oracle --tools test/hammer --episodes 10 --workers 2 --json out/demo-hammer.json
+	$(BIN)/keto evaluate --task push --policy oracle --tools test/hammer --episodes 5 --workers 2 --json out/demo-push.json
+	$(BIN)/keto evaluate --task reach --policy oracle --tools test/hammer --episodes 5 --workers 2 --json out/demo-reach.json
+
+bench: $(STAMP)
+	$(BIN)/keto bench --task hammer --episodes 20
+	$(BIN)/keto bench --task push --episodes 20
+	$(BIN)/keto bench --task reach --episodes 20
