@@ -19,7 +19,8 @@ import keto
 from keto.env import FAILURES, KetoEnv
 from keto.errors import KetoError
 from keto.evaluation import EvalConfig, policy_rng, run_episode
-from keto.keypoints import Keypoints, keypoints_to_action
+from keto.keypoints import Keypoints
+from keto.policies.base import keypoints_to_action
 from keto.policies import make_policy
 from keto.sim.camera import NUM_POINTS, CameraConfig
 from keto.tasks.hammer import Hammer

@@ -100,7 +100,7 @@ class Runner:
             rng = policy_rng(seed)
             if isinstance(self.policy, KeypointPolicy):
                 keypoints = self.policy.keypoints(obs, rng, privileged)
-                action = self.policy.action_for(keypoints, obs)
+                action = self.policy.action_for(keypoints, obs, rng)
             else:
                 action = self.policy.act(obs, rng, privileged)
             _, _, _, _, outcome = env.step(action)

@@ -82,7 +82,7 @@ def render_episode(task: str, policy: str, tools: str, seed: int, out: Path, vid
     keypoints = None
     if isinstance(pol, KeypointPolicy):
         keypoints = pol.keypoints(obs, rng, privileged)
-        action = pol.action_for(keypoints, obs)
+        action = pol.action_for(keypoints, obs, rng)
     else:
         action = pol.act(obs, rng, privileged)
 

@@ -58,6 +58,7 @@ def _surface(tool: Tool) -> tuple[np.ndarray, np.ndarray]:
 class OraclePolicy(KeypointPolicy):
     name = "oracle"
     privileged = True
+    select_grasp = False
 
     def __init__(self, task: str) -> None:
         if task not in ("hammer", "push", "reach", "pull"):
