@@ -63,6 +63,12 @@ def _output_file(path: str) -> Path:
     return out
 
 
+def _policy_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--checkpoint", default=None, help="model folder for --policy keto (default: shipped)")
+    parser.add_argument("--explore", type=float, default=0.0,
+                        help="keto policy: probability of trying a lower-ranked candidate")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="keto", description="Keypoint representations for tool manipulation, in PyBullet.")
     parser.add_argument("--version", action="version", version=f"keto {__version__}")
@@ -70,13 +76,14 @@ def build_parser() -> argparse.ArgumentParser:
 
     ev = sub.add_parser("evaluate", help="run episodes of a task with a policy and report the success rate")
     ev.add_argument("--task", default="hammer", help="hammer, push, reach or pull")
-    ev.add_argument("--policy", default="oracle", help="noop, random or oracle")
+    ev.add_argument("--policy", default="oracle", help="noop, random, heuristic, oracle or keto")
     ev.add_argument("--tools", default="test/hammer", help="built-in set (test/hammer, ...) or a folder of tools")
     ev.add_argument("--episodes", type=_positive("--episodes"), default=100)
     ev.add_argument("--seed", type=_non_negative("--seed"), default=0)
     ev.add_argument("--workers", type=_positive("--workers"), default=1)
     ev.add_argument("--layout", default="fixed", help="fixed (the paper's protocol) or random")
     ev.add_argument("--json", type=_output_file, default=None, help="write the result and every record here")
+    _policy_options(ev)
     ev.add_argument("--quiet", action="store_true", help="no progress bar")
 
     tools = sub.add_parser("tools", help="export or list tools")
@@ -88,12 +95,71 @@ def build_parser() -> argparse.ArgumentParser:
     show = tsub.add_parser("show", help="print a table of the tools in a spec")
     show.add_argument("spec")
 
+    ren = sub.add_parser("render", help="draw an episode's keypoints on the top-down view (and record a clip)")
+    ren.add_argument("--task", default="hammer")
+    ren.add_argument("--policy", default="heuristic")
+    ren.add_argument("--tools", default="test/hammer")
+    ren.add_argument("--seed", type=_non_negative("--seed"), default=0)
+    ren.add_argument("--tool-index", type=_non_negative("--tool-index"), default=None,
+                     help="which tool of the spec (default: drawn from the seed)")
+    ren.add_argument("--out", type=_output_file, required=True, help="PNG path")
+    ren.add_argument("--video", type=_output_file, default=None, help="GIF (or MP4) of the episode")
+
     bench = sub.add_parser("bench", help="time episodes and print where the time goes")
     bench.add_argument("--task", default="hammer")
     bench.add_argument("--policy", default="oracle")
     bench.add_argument("--tools", default="test/hammer")
     bench.add_argument("--episodes", type=_positive("--episodes"), default=20)
     bench.add_argument("--json", type=_output_file, default=None)
+
+    col = sub.add_parser("collect", help="run episodes and store observations, keypoints, actions and outcomes "
+                                         "(HDF5 shards; rerun the same command to resume)")
+    col.add_argument("--task", default="hammer", help="hammer, push, reach or pull")
+    col.add_argument("--policy", default="oracle", help="noop, random, heuristic, oracle or keto")
+    col.add_argument("--tools", default="test/hammer", help="built-in set (test/hammer, ...) or a folder of tools")
+    col.add_argument("--episodes", type=_positive("--episodes"), default=100, help="seeds SEED .. SEED+EPISODES-1")
+    col.add_argument("--seed", type=_non_negative("--seed"), default=0)
+    col.add_argument("--workers", type=_positive("--workers"), default=1, help="worker processes (or Ray actors)")
+    col.add_argument("--out", required=True, type=Path, help="dataset folder (new, empty, or one to resume)")
+    col.add_argument("--backend", default="process", help="process (this machine) or ray")
+    col.add_argument("--address", default=None, help="Ray cluster address (default: start a local Ray instance)")
+    col.add_argument("--layout", default="fixed", help="fixed (the paper's protocol) or random")
+    col.add_argument("--part-size", type=_positive("--part-size"), default=32,
+                     help="episodes per merged part file (each episode is saved at once regardless)")
+    col.add_argument("--quiet", action="store_true", help="no progress bar")
+    _policy_options(col)
+
+    tr = sub.add_parser("train", help="train a keypoint generator on collected trials")
+    tr.add_argument("--task", required=True)
+    tr.add_argument("--data", required=True, nargs="+", type=Path, help="one or more dataset folders")
+    tr.add_argument("--out", required=True, type=Path, help="run folder (checkpoint, logs)")
+    tr.add_argument("--iterations", type=_positive("--iterations"), default=3000)
+    tr.add_argument("--seed", type=_non_negative("--seed"), default=0)
+    tr.add_argument("--preset", default="default", help="default (fast on a CPU) or paper")
+    tr.add_argument("--resume", action="store_true", help="continue the run in --out")
+    tr.add_argument("--quiet", action="store_true")
+
+    ss = sub.add_parser("selfsup", help="the self-supervised loop: heuristic bootstrap, then collect/train/evaluate")
+    ss.add_argument("--task", required=True)
+    ss.add_argument("--rounds", type=_positive("--rounds"), default=4)
+    ss.add_argument("--episodes-per-round", type=_positive("--episodes-per-round"), default=400)
+    ss.add_argument("--eval-episodes", type=_positive("--eval-episodes"), default=100)
+    ss.add_argument("--iterations", type=_positive("--iterations"), default=3000)
+    ss.add_argument("--workers", type=_positive("--workers"), default=2)
+    ss.add_argument("--explore", type=float, default=0.2)
+    ss.add_argument("--seed", type=_non_negative("--seed"), default=0)
+    ss.add_argument("--out", required=True, type=Path)
+    ss.add_argument("--quiet", action="store_true")
+
+    data = sub.add_parser("dataset", help="inspect or export a collected dataset")
+    dsub = data.add_subparsers(dest="dataset_command", parser_class=_Parser)
+    dinfo = dsub.add_parser("info", help="episodes, success rates, failure reasons, storage, corrupt parts")
+    dinfo.add_argument("dir", type=Path)
+    dinfo.add_argument("--json", action="store_true", help="print the numbers as JSON")
+    dexp = dsub.add_parser("export", help="write the episodes as one .npz or a LeRobot-style folder")
+    dexp.add_argument("dir", type=Path)
+    dexp.add_argument("--format", required=True, help="npz or lerobot")
+    dexp.add_argument("--out", required=True, type=Path, help="a .npz file (npz) or a new folder (lerobot)")
     return parser
 
 
@@ -101,7 +167,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     from keto.evaluation import EvalConfig, one_line, run, write_json
 
     config = EvalConfig(task=args.task, policy=args.policy, tools=args.tools, episodes=args.episodes,
-                        seed=args.seed, workers=args.workers, layout=args.layout)
+                        seed=args.seed, workers=args.workers, layout=args.layout, checkpoint=args.checkpoint,
+                        explore=args.explore)
     result = run(config, progress=not args.quiet)
     if args.json is not None:
         write_json(result, args.json)
@@ -130,6 +197,19 @@ def _cmd_tools(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_render(args: argparse.Namespace) -> int:
+    from keto.evaluation import EvalConfig
+    from keto.render import render_episode
+
+    EvalConfig(task=args.task, policy=args.policy, tools=args.tools, seed=args.seed).validate()
+    if args.out.suffix.lower() != ".png":
+        raise KetoError(f"--out {args.out} must be a .png file")
+    outcome = render_episode(args.task, args.policy, args.tools, args.seed, args.out, args.video, args.tool_index)
+    status = "success" if outcome["success"] else f"failure ({outcome['failure']})"
+    print(f"wrote {args.out}" + (f" and {args.video}" if args.video else "") + f": {status}")
+    return 0
+
+
 def _cmd_bench(args: argparse.Namespace) -> int:
     from keto.benchmarks import episode_benchmark, write_json
 
@@ -141,6 +221,87 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_collect(args: argparse.Namespace) -> int:
+    from keto.data.collect import CollectConfig, collect, one_line
+
+    config = CollectConfig(out=args.out, task=args.task, policy=args.policy, tools=args.tools,
+                           episodes=args.episodes, seed=args.seed, workers=args.workers, layout=args.layout,
+                           backend=args.backend, address=args.address, part_size=args.part_size,
+                           checkpoint=args.checkpoint, explore=args.explore)
+    info = collect(config, progress=not args.quiet)
+    print(one_line(info))
+    return 0 if info["missing"] == 0 else 1
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    from keto.selfsup import load_trials
+    from keto.tasks import TASKS
+    from keto.training import TrainConfig, Trainer
+
+    if args.task not in TASKS:
+        raise KetoError(f"unknown task {args.task!r} (expected one of {', '.join(TASKS)})")
+    if args.preset not in ("default", "paper"):
+        raise KetoError(f"unknown preset {args.preset!r} (expected default or paper)")
+    for folder in args.data:
+        if not folder.is_dir():
+            raise KetoError(f"--data {folder} is not a dataset folder")
+    base = TrainConfig.paper(args.task) if args.preset == "paper" else TrainConfig(task=args.task)
+    config = TrainConfig(**{**base.__dict__, "iterations": args.iterations, "seed": args.seed})
+    if args.resume and not (args.out / "train_state.json").exists():
+        raise KetoError(f"--resume: {args.out} holds no training run")
+    if not args.resume and (args.out / "model.safetensors").exists():
+        raise KetoError(f"{args.out} already holds a model; pass --resume to continue it or choose another --out")
+    data = load_trials(list(args.data))
+    trainer = Trainer(config, data, args.out, meta={"data": [str(d) for d in args.data], "trials": len(data)})
+    metrics = trainer.run(progress=not args.quiet, resume=args.resume)
+    shown = ", ".join(f"{k} {v:.3f}" for k, v in metrics.items() if k.startswith("val_"))
+    print(f"trained {args.task} for {trainer.iteration} iterations on {len(data)} trials "
+          f"({int(data.success.sum())} successes): {shown or 'no validation split'}; checkpoint in {args.out}")
+    return 0
+
+
+def _cmd_selfsup(args: argparse.Namespace) -> int:
+    from keto.selfsup import SelfSupConfig, run_selfsup
+    from keto.tasks import TASKS
+
+    if args.task not in TASKS:
+        raise KetoError(f"unknown task {args.task!r} (expected one of {', '.join(TASKS)})")
+    if not 0.0 <= args.explore <= 1.0:
+        raise KetoError(f"--explore must be within [0, 1], got {args.explore}")
+    config = SelfSupConfig(task=args.task, out=args.out, rounds=args.rounds,
+                           episodes_per_round=args.episodes_per_round, eval_episodes=args.eval_episodes,
+                           workers=args.workers, explore=args.explore, iterations=args.iterations, seed=args.seed)
+    curve = run_selfsup(config, progress=not args.quiet)
+    for point in curve["rounds"]:
+        rates = ", ".join(f"test/{f} {100 * point[f]['success_rate']:.1f}%" for f in ("hammer", "other"))
+        print(f"round {point['round']}: {point['trials']} trials, {rates}")
+    print(f"learning curve in {args.out / 'curve.png'} and {args.out / 'curve.json'}")
+    return 0
+
+
+def _cmd_dataset(args: argparse.Namespace) -> int:
+    from keto.data.store import format_info, open_dataset
+
+    if args.dataset_command is None:
+        raise KetoError("keto dataset: choose a command: info or export")
+    if not args.dir.is_dir():
+        raise KetoError(f"{args.dir} is not a folder")
+    if args.dataset_command == "info":
+        import json
+
+        info = open_dataset(args.dir, verify="all").info()
+        print(json.dumps(info, indent=2) if args.json else format_info(info))
+        return 0
+    from keto.data.export import EXPORT_FORMATS, export
+
+    if args.format not in EXPORT_FORMATS:
+        raise KetoError(f"unknown export format {args.format!r} (expected one of {', '.join(EXPORT_FORMATS)})")
+    ds = open_dataset(args.dir)
+    written = export(ds, args.format, args.out)
+    print(f"wrote {len(ds)} episodes to {written} ({args.format})")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     try:
@@ -148,7 +309,9 @@ def main(argv: list[str] | None = None) -> int:
         if args.command is None:
             parser.print_help()
             return 2
-        return {"evaluate": _cmd_evaluate, "tools": _cmd_tools, "bench": _cmd_bench}[args.command](args)
+        return {"evaluate": _cmd_evaluate, "tools": _cmd_tools, "bench": _cmd_bench, "render": _cmd_render,
+                "collect": _cmd_collect, "dataset": _cmd_dataset, "train": _cmd_train,
+                "selfsup": _cmd_selfsup}[args.command](args)
     except KetoError as err:
         print(f"keto: error: {err}", file=sys.stderr)
         return 2

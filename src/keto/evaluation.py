@@ -38,6 +38,8 @@ class EvalConfig:
         seed: seed of episode 0; episode i uses ``seed + i``.
         workers: worker processes (1 runs in this process).
         layout: ``fixed`` or ``random``.
+        checkpoint: model folder for the ``keto`` policy (default: the shipped model of the task).
+        explore: probability that the ``keto`` policy tries a lower-ranked candidate.
     """
 
     task: str = "hammer"
@@ -47,6 +49,8 @@ class EvalConfig:
     seed: int = 0
     workers: int = 1
     layout: str = "fixed"
+    checkpoint: str | None = None
+    explore: float = 0.0
 
     def validate(self) -> None:
         from keto.policies import POLICIES
@@ -64,6 +68,10 @@ class EvalConfig:
             raise KetoError(f"--workers must be at least 1, got {self.workers}")
         if self.seed < 0:
             raise KetoError(f"--seed must be non-negative, got {self.seed}")
+        if not 0.0 <= self.explore <= 1.0:
+            raise KetoError(f"--explore must be within [0, 1], got {self.explore}")
+        if self.checkpoint is not None and self.policy != "keto":
+            raise KetoError(f"--checkpoint is for the keto policy, not {self.policy!r}")
 
 
 def policy_rng(seed: int) -> np.random.Generator:
@@ -80,7 +88,7 @@ class Runner:
 
         self.config = config
         self.env = KetoEnv(config.task, config.tools, layout=config.layout)
-        self.policy = make_policy(config.policy, config.task)
+        self.policy = make_policy(config.policy, config.task, config.checkpoint, config.explore)
         if self.policy.privileged and not all(t.labelled for t in self.env.tools):
             unlabelled = next(t.name for t in self.env.tools if not t.labelled)
             raise KetoError(f"the {config.policy} policy needs tools with labelled parts; {unlabelled!r} has none")

@@ -9,11 +9,11 @@ from keto.policies.noop import NoopPolicy
 from keto.policies.oracle import OraclePolicy
 from keto.policies.random import RandomPolicy
 
-POLICIES = ("noop", "random", "heuristic", "oracle")
+POLICIES = ("noop", "random", "heuristic", "oracle", "keto")
 
 
-def make_policy(name: str, task: str) -> Policy:
-    """A policy by name for a task."""
+def make_policy(name: str, task: str, checkpoint: str | None = None, explore: float = 0.0) -> Policy:
+    """A policy by name for a task; ``keto`` loads ``checkpoint`` (default: the shipped model)."""
     if name == "noop":
         return NoopPolicy()
     if name == "random":
@@ -22,6 +22,11 @@ def make_policy(name: str, task: str) -> Policy:
         return HeuristicPolicy(task)
     if name == "oracle":
         return OraclePolicy(task)
+    if name == "keto":
+        from keto.checkpoints import default_checkpoint
+        from keto.policies.learned import KetoPolicy
+
+        return KetoPolicy(task, checkpoint or default_checkpoint(task), explore=explore)
     raise KetoError(f"unknown policy {name!r} (expected one of {', '.join(POLICIES)})")
 
 

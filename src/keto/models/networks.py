@@ -1,0 +1,139 @@
+"""The keypoint generator's networks: a PointNet backbone, a CVAE proposal net and an evaluator.
+
+All three work in the canonical tool frame (:mod:`keto.models.frame`). A keypoint triple is eight
+numbers there: grasp point (3), function point (3), unit effect direction in the plane (2).
+
+* :class:`PointNet` maps a cloud (B, N, 3) to per-point features (B, N, F) and a global feature
+  (B, F) by a shared MLP and a max pool. It has no normalisation layers: nothing depends on
+  batch statistics, so one candidate's score never depends on the others (the authors' batch
+  norm used batch moments at inference).
+* :class:`KeypointCVAE` (Sec. IV-C): the encoder sees the cloud feature and a successful triple
+  and gives a Gaussian over a small latent; the decoder maps the cloud feature and a latent sample
+  to a triple. Trained with l1 reconstruction plus a weighted KL term; at inference it decodes
+  ``B = 256`` latent samples into candidates.
+* :class:`KeypointEvaluator` scores (cloud, triple) -> logit of success. Besides the global
+  feature it pools the per-point features of the cloud's neighbourhood of the grasp and of the
+  function point, so the score sees the local geometry where the tool is held and where it acts.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+from torch import nn
+
+TRIPLE = 8
+
+
+@dataclass(frozen=True)
+class NetConfig:
+    """Architecture. The default trains in minutes on two CPU cores; ``paper()`` is the paper's size."""
+
+    widths: tuple[int, ...] = (64, 128, 128)
+    latent: int = 4
+    hidden: int = 256
+    neighbours: int = 32
+    points: int = 256  # points per cloud fed to the networks (subsampled from the 1024)
+
+    @staticmethod
+    def paper() -> NetConfig:
+        return NetConfig(widths=(64, 128, 1024), latent=2, hidden=512, neighbours=64, points=1024)
+
+    def to_dict(self) -> dict:
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+
+    @staticmethod
+    def from_dict(d: dict) -> NetConfig:
+        d = dict(d)
+        d["widths"] = tuple(d["widths"])
+        return NetConfig(**d)
+
+
+def mlp(sizes: list[int], last_activation: bool = False) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for i in range(len(sizes) - 1):
+        layers.append(nn.Linear(sizes[i], sizes[i + 1]))
+        if i < len(sizes) - 2 or last_activation:
+            layers.append(nn.ReLU())
+    return nn.Sequential(*layers)
+
+
+class PointNet(nn.Module):
+    def __init__(self, widths: tuple[int, ...]) -> None:
+        super().__init__()
+        self.shared = mlp([3, *widths], last_activation=True)
+        self.width = widths[-1]
+
+    def forward(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        per_point = self.shared(points)
+        return per_point, per_point.max(dim=1).values
+
+
+class KeypointCVAE(nn.Module):
+    def __init__(self, config: NetConfig) -> None:
+        super().__init__()
+        self.config = config
+        f, h, z = config.widths[-1], config.hidden, config.latent
+        self.backbone = PointNet(config.widths)
+        self.encoder = mlp([f + TRIPLE, h, h, 2 * z])
+        self.decoder = mlp([f + z, h, h, TRIPLE])
+
+    def encode(self, feature: torch.Tensor, triple: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        mu, log_var = self.encoder(torch.cat([feature, triple], dim=-1)).chunk(2, dim=-1)
+        return mu, log_var.clamp(-10, 10)
+
+    def decode(self, feature: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        out = self.decoder(torch.cat([feature, z], dim=-1))
+        effect = nn.functional.normalize(out[..., 6:8], dim=-1)
+        return torch.cat([out[..., :6], effect], dim=-1)
+
+    def loss(self, points: torch.Tensor, triple: torch.Tensor, kl_weight: float) -> tuple[torch.Tensor, dict]:
+        _, feature = self.backbone(points)
+        mu, log_var = self.encode(feature, triple)
+        z = mu + torch.randn_like(mu) * (0.5 * log_var).exp()
+        recon = self.decode(feature, z)
+        l1 = (recon - triple).abs().sum(dim=-1).mean()
+        kl = 0.5 * (mu.pow(2) + log_var.exp() - log_var - 1).sum(dim=-1).mean()
+        return l1 + kl_weight * kl, {"reconstruction": float(l1.detach()), "kl": float(kl.detach())}
+
+    @torch.no_grad()
+    def sample(self, points: torch.Tensor, count: int, generator: torch.Generator) -> torch.Tensor:
+        """(count, 8) candidate triples for one cloud (1, N, 3)."""
+        _, feature = self.backbone(points)
+        z = torch.randn(count, self.config.latent, generator=generator)
+        return self.decode(feature.expand(count, -1), z)
+
+
+class KeypointEvaluator(nn.Module):
+    def __init__(self, config: NetConfig) -> None:
+        super().__init__()
+        self.config = config
+        f, h = config.widths[-1], config.hidden
+        self.backbone = PointNet(config.widths)
+        self.local = mlp([f + 3, f], last_activation=True)
+        self.head = mlp([3 * f + TRIPLE, h, h // 2, 1])
+
+    def _pool_near(self, points: torch.Tensor, per_point: torch.Tensor, centre: torch.Tensor) -> torch.Tensor:
+        """Max-pooled features of the points nearest ``centre`` (B, C, 3) -> (B, C, F)."""
+        k = min(self.config.neighbours, points.shape[1])
+        dist = torch.cdist(centre[..., :2], points[..., :2])  # (B, C, N)
+        index = dist.topk(k, dim=-1, largest=False).indices  # (B, C, k)
+        b, c, _ = index.shape
+        gathered = torch.gather(per_point.unsqueeze(1).expand(b, c, -1, -1), 2,
+                                index.unsqueeze(-1).expand(-1, -1, -1, per_point.shape[-1]))
+        near_pts = torch.gather(points.unsqueeze(1).expand(b, c, -1, -1), 2, index.unsqueeze(-1).expand(-1, -1, -1, 3))
+        rel = near_pts - centre.unsqueeze(2)
+        return self.local(torch.cat([gathered, rel], dim=-1)).max(dim=2).values
+
+    def forward(self, points: torch.Tensor, triples: torch.Tensor) -> torch.Tensor:
+        """Logits (B, C) for C candidate triples per cloud: points (B, N, 3), triples (B, C, 8)."""
+        per_point, feature = self.backbone(points)
+        near_grasp = self._pool_near(points, per_point, triples[..., 0:3])
+        near_function = self._pool_near(points, per_point, triples[..., 3:6])
+        glob = feature.unsqueeze(1).expand(-1, triples.shape[1], -1)
+        return self.head(torch.cat([glob, near_grasp, near_function, triples], dim=-1)).squeeze(-1)
+
+
+def parameter_count(module: nn.Module) -> int:
+    return sum(p.numel() for p in module.parameters())
