@@ -21,30 +21,27 @@ class _Parser(argparse.ArgumentParser):
         raise KetoError(f"{prog}: {message}" if prog else message)
 
 
-def _positive(name: str):
+def _whole(name: str, minimum: int):
+    """An argparse type: a whole number >= ``minimum``, or a one-line KetoError naming the option."""
     def parse(text: str) -> int:
         try:
             value = int(text)
         except ValueError:
             raise KetoError(f"{name} must be a whole number, got {text!r}") from None
-        if value < 1:
-            raise KetoError(f"{name} must be at least 1, got {value}")
+        if value < minimum:
+            bound = "at least 1" if minimum == 1 else "non-negative" if minimum == 0 else f"at least {minimum}"
+            raise KetoError(f"{name} must be {bound}, got {value}")
         return value
 
     return parse
+
+
+def _positive(name: str):
+    return _whole(name, 1)
 
 
 def _non_negative(name: str):
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise KetoError(f"{name} must be a whole number, got {text!r}") from None
-        if value < 0:
-            raise KetoError(f"{name} must be non-negative, got {value}")
-        return value
-
-    return parse
+    return _whole(name, 0)
 
 
 def _output_file(path: str) -> Path:

@@ -148,6 +148,9 @@ class Trainer:
         order = self.rng.permutation(len(data))
         n_val = max(1, int(round(config.val_fraction * len(data)))) if len(data) >= 10 else 0
         self.val, self.train = order[:n_val], order[n_val:]
+        # validation sees a fixed random subset of each cloud (camera order is not a sample)
+        self.val_points = np.random.default_rng(config.seed + 1).permutation(data.points.shape[1])[
+            : config.network.points]
         self.pos = self.train[data.success[self.train]]
         self.neg = self.train[~data.success[self.train]]
         if len(self.pos) == 0:
@@ -190,7 +193,7 @@ class Trainer:
         pos = self.rng.choice(self.pos, size=cfg.batch, replace=len(self.pos) < cfg.batch)
         pts, tri = self._batch(pos)
         self.model.cvae.train()
-        loss, parts = self.model.cvae.loss(pts, tri, cfg.kl_weight)
+        loss, parts = self.model.cvae.loss(pts, tri, cfg.kl_weight, self.torch_gen)
         self.opt_cvae.zero_grad()
         loss.backward()
         self.opt_cvae.step()
@@ -230,7 +233,7 @@ class Trainer:
         scores, labels, recon = [], [], []
         for start in range(0, len(self.val), 64):
             index = self.val[start:start + 64]
-            pts = torch.as_tensor(self.data.points[index][:, : self.config.network.points])
+            pts = torch.as_tensor(self.data.points[index][:, self.val_points])
             tri = torch.as_tensor(self.data.triples[index])
             self.model.evaluator.eval()
             scores.append(torch.sigmoid(self.model.evaluator(pts, tri.unsqueeze(1))[:, 0]).numpy())

@@ -145,12 +145,14 @@ class KeypointGenerator:
                             f"is not {FORMAT_VERSION}")
         if config.get("frame_scale") != SCALE:
             raise KetoError(f"checkpoint {config_path}: frame scale {config.get('frame_scale')} is not {SCALE}")
+        if not isinstance(config.get("task"), str):
+            raise KetoError(f"checkpoint {config_path}: no task named")
         if task is not None and config.get("task") != task:
             raise KetoError(f"checkpoint {folder} is for task {config.get('task')!r}, not {task!r}")
         try:
             net = NetConfig.from_dict(config["network"])
         except (KeyError, TypeError, ValueError) as err:
-            raise KetoError(f"checkpoint {config_path}: bad network config ({err})") from None
+            raise KetoError(f"checkpoint {config_path}: bad network config ({str(err).splitlines()[0]})") from None
         meta = {k: v for k, v in config.items()
                 if k not in ("format", "format_version", "keto_version", "task", "network", "frame_scale", "candidates")}
         model = KeypointGenerator(config["task"], net, meta)

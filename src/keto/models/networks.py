@@ -36,6 +36,14 @@ class NetConfig:
     neighbours: int = 32
     points: int = 256  # points per cloud fed to the networks (subsampled from the 1024)
 
+    def __post_init__(self) -> None:
+        whole = lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= 1  # noqa: E731
+        if not isinstance(self.widths, tuple) or not self.widths or not all(whole(w) for w in self.widths):
+            raise ValueError(f"network widths must be a non-empty list of positive whole numbers, got {self.widths!r}")
+        for name in ("latent", "hidden", "neighbours", "points"):
+            if not whole(getattr(self, name)):
+                raise ValueError(f"network {name} must be a positive whole number, got {getattr(self, name)!r}")
+
     @staticmethod
     def paper() -> NetConfig:
         return NetConfig(widths=(64, 128, 1024), latent=2, hidden=512, neighbours=64, points=1024)
@@ -46,6 +54,8 @@ class NetConfig:
     @staticmethod
     def from_dict(d: dict) -> NetConfig:
         d = dict(d)
+        if not isinstance(d.get("widths"), list):
+            raise ValueError(f"network widths must be a list, got {d.get('widths')!r}")
         d["widths"] = tuple(d["widths"])
         return NetConfig(**d)
 
@@ -88,10 +98,13 @@ class KeypointCVAE(nn.Module):
         effect = nn.functional.normalize(out[..., 6:8], dim=-1)
         return torch.cat([out[..., :6], effect], dim=-1)
 
-    def loss(self, points: torch.Tensor, triple: torch.Tensor, kl_weight: float) -> tuple[torch.Tensor, dict]:
+    def loss(self, points: torch.Tensor, triple: torch.Tensor, kl_weight: float,
+             generator: torch.Generator | None = None) -> tuple[torch.Tensor, dict]:
         _, feature = self.backbone(points)
         mu, log_var = self.encode(feature, triple)
-        z = mu + torch.randn_like(mu) * (0.5 * log_var).exp()
+        # the noise comes from the trainer's own generator, which a resumed run restores
+        eps = torch.randn(mu.shape, generator=generator, dtype=mu.dtype)
+        z = mu + eps * (0.5 * log_var).exp()
         recon = self.decode(feature, z)
         l1 = (recon - triple).abs().sum(dim=-1).mean()
         kl = 0.5 * (mu.pow(2) + log_var.exp() - log_var - 1).sum(dim=-1).mean()
