@@ -1,6 +1,7 @@
 # Developer entry points. The virtual environment lives in .venv; nothing is installed globally.
 #   make test    install (first time, or after pyproject.toml changes) and run the test suite
-#   make demo    a small real run of the oracle on hammer, push and reach; results in out/
+#   make demo    a small real run of the oracle on hammer, push and reach, and of the shipped KETO
+#                models on non-hammers; results and a keypoint picture in out/
 #   make bench   time episodes per task (one core) and print where the time goes
 
 PYTHON ?= python3
@@ -28,6 +29,8 @@ demo: $(STAMP)
 	$(BIN)/keto evaluate --task hammer --policy oracle --tools test/hammer --episodes 10 --workers 2 --json out/demo-hammer.json
 	$(BIN)/keto evaluate --task push --policy oracle --tools test/hammer --episodes 5 --workers 2 --json out/demo-push.json
 	$(BIN)/keto evaluate --task reach --policy oracle --tools test/hammer --episodes 5 --workers 2 --json out/demo-reach.json
+	$(BIN)/keto evaluate --task hammer --policy keto --tools test/other --episodes 10 --workers 2 --json out/demo-keto-hammer.json
+	$(BIN)/keto render --task reach --policy keto --tools test/other --seed 6 --out out/demo-keto-reach.png
 
 bench: $(STAMP)
 	$(BIN)/keto bench --task hammer --episodes 20
