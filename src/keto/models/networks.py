@@ -127,23 +127,32 @@ class KeypointEvaluator(nn.Module):
         self.local = mlp([f + 3, f], last_activation=True)
         self.head = mlp([3 * f + TRIPLE, h, h // 2, 1])
 
-    def _pool_near(self, points: torch.Tensor, per_point: torch.Tensor, centre: torch.Tensor) -> torch.Tensor:
-        """Max-pooled features of the points nearest ``centre`` (B, C, 3) -> (B, C, F)."""
+    def _pool_near(self, points: torch.Tensor, projected: torch.Tensor, centre: torch.Tensor) -> torch.Tensor:
+        """Max-pooled local features of the points nearest ``centre`` (B, C, 3) -> (B, C, F).
+
+        The local layer is ReLU(W [feature; point - centre] + b). Its feature half is applied
+        once per point (``projected``) rather than once per (candidate, neighbour) pair: the same
+        numbers, for a fraction of the cost with 256 candidates.
+        """
         k = min(self.config.neighbours, points.shape[1])
         dist = torch.cdist(centre[..., :2], points[..., :2])  # (B, C, N)
         index = dist.topk(k, dim=-1, largest=False).indices  # (B, C, k)
         b, c, _ = index.shape
-        gathered = torch.gather(per_point.unsqueeze(1).expand(b, c, -1, -1), 2,
-                                index.unsqueeze(-1).expand(-1, -1, -1, per_point.shape[-1]))
-        near_pts = torch.gather(points.unsqueeze(1).expand(b, c, -1, -1), 2, index.unsqueeze(-1).expand(-1, -1, -1, 3))
+        flat = index.reshape(b, c * k)
+        gathered = torch.gather(projected, 1, flat.unsqueeze(-1).expand(-1, -1, projected.shape[-1])).reshape(b, c, k, -1)
+        near_pts = torch.gather(points, 1, flat.unsqueeze(-1).expand(-1, -1, 3)).reshape(b, c, k, 3)
         rel = near_pts - centre.unsqueeze(2)
-        return self.local(torch.cat([gathered, rel], dim=-1)).max(dim=2).values
+        linear = self.local[0]
+        w_rel = linear.weight[:, -3:]
+        return torch.relu(gathered + rel @ w_rel.T + linear.bias).max(dim=2).values
 
     def forward(self, points: torch.Tensor, triples: torch.Tensor) -> torch.Tensor:
         """Logits (B, C) for C candidate triples per cloud: points (B, N, 3), triples (B, C, 8)."""
         per_point, feature = self.backbone(points)
-        near_grasp = self._pool_near(points, per_point, triples[..., 0:3])
-        near_function = self._pool_near(points, per_point, triples[..., 3:6])
+        linear = self.local[0]
+        projected = per_point @ linear.weight[:, :-3].T  # (B, N, F): the per-point half of the local layer
+        near_grasp = self._pool_near(points, projected, triples[..., 0:3])
+        near_function = self._pool_near(points, projected, triples[..., 3:6])
         glob = feature.unsqueeze(1).expand(-1, triples.shape[1], -1)
         return self.head(torch.cat([glob, near_grasp, near_function, triples], dim=-1)).squeeze(-1)
 
