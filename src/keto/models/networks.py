@@ -130,27 +130,27 @@ class KeypointEvaluator(nn.Module):
     def _pool_near(self, points: torch.Tensor, projected: torch.Tensor, centre: torch.Tensor) -> torch.Tensor:
         """Max-pooled local features of the points nearest ``centre`` (B, C, 3) -> (B, C, F).
 
-        The local layer is ReLU(W [feature; point - centre] + b). Its feature half is applied
-        once per point (``projected``) rather than once per (candidate, neighbour) pair: the same
-        numbers, for a fraction of the cost with 256 candidates.
+        The local layer is max over the k nearest points of ReLU(W_f f_i + W_r (p_i - c) + b).
+        Because W_r (p_i - c) = W_r p_i - W_r c and ReLU is monotone, this equals
+        ReLU(max_i (W_f f_i + W_r p_i) - W_r c + b): the per-point part (``projected``) is computed
+        once per cloud, and each candidate costs a gather and a max instead of a layer per
+        (candidate, neighbour) pair. Same numbers, a fraction of the work with 256 candidates.
         """
         k = min(self.config.neighbours, points.shape[1])
         dist = torch.cdist(centre[..., :2], points[..., :2])  # (B, C, N)
         index = dist.topk(k, dim=-1, largest=False).indices  # (B, C, k)
         b, c, _ = index.shape
-        flat = index.reshape(b, c * k)
-        gathered = torch.gather(projected, 1, flat.unsqueeze(-1).expand(-1, -1, projected.shape[-1])).reshape(b, c, k, -1)
-        near_pts = torch.gather(points, 1, flat.unsqueeze(-1).expand(-1, -1, 3)).reshape(b, c, k, 3)
-        rel = near_pts - centre.unsqueeze(2)
+        flat = index.reshape(b, c * k, 1).expand(-1, -1, projected.shape[-1])
+        pooled = torch.gather(projected, 1, flat).reshape(b, c, k, -1).max(dim=2).values
         linear = self.local[0]
-        w_rel = linear.weight[:, -3:]
-        return torch.relu(gathered + rel @ w_rel.T + linear.bias).max(dim=2).values
+        return torch.relu(pooled - centre @ linear.weight[:, -3:].T + linear.bias)
 
     def forward(self, points: torch.Tensor, triples: torch.Tensor) -> torch.Tensor:
         """Logits (B, C) for C candidate triples per cloud: points (B, N, 3), triples (B, C, 8)."""
         per_point, feature = self.backbone(points)
         linear = self.local[0]
-        projected = per_point @ linear.weight[:, :-3].T  # (B, N, F): the per-point half of the local layer
+        # (B, N, F): the per-point part of the local layer, W_f f_i + W_r p_i
+        projected = per_point @ linear.weight[:, :-3].T + points @ linear.weight[:, -3:].T
         near_grasp = self._pool_near(points, projected, triples[..., 0:3])
         near_function = self._pool_near(points, projected, triples[..., 3:6])
         glob = feature.unsqueeze(1).expand(-1, triples.shape[1], -1)

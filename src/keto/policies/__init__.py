@@ -9,11 +9,15 @@ from keto.policies.noop import NoopPolicy
 from keto.policies.oracle import OraclePolicy
 from keto.policies.random import RandomPolicy
 
-POLICIES = ("noop", "random", "heuristic", "oracle", "keto")
+POLICIES = ("noop", "random", "heuristic", "oracle", "keto", "template")
 
 
 def make_policy(name: str, task: str, checkpoint: str | None = None, explore: float = 0.0) -> Policy:
-    """A policy by name for a task; ``keto`` loads ``checkpoint`` (default: the shipped model)."""
+    """A policy by name for a task.
+
+    ``keto`` loads ``checkpoint`` (default: the shipped model); ``template`` needs one: a saved
+    template library (``.npz``) or a folder of collected datasets.
+    """
     if name == "noop":
         return NoopPolicy()
     if name == "random":
@@ -27,6 +31,12 @@ def make_policy(name: str, task: str, checkpoint: str | None = None, explore: fl
         from keto.policies.learned import KetoPolicy
 
         return KetoPolicy(task, checkpoint or default_checkpoint(task), explore=explore)
+    if name == "template":
+        from keto.policies.template import TemplatePolicy
+
+        if checkpoint is None:
+            raise KetoError("the template policy needs a library: --checkpoint LIBRARY.npz or a dataset folder")
+        return TemplatePolicy(task, checkpoint)
     raise KetoError(f"unknown policy {name!r} (expected one of {', '.join(POLICIES)})")
 
 
