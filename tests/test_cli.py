@@ -18,14 +18,6 @@ RESULT_KEYS = {"task", "policy", "tools", "episodes", "successes", "success_rate
 RECORD_KEYS = {"seed", "tool", "success", "grasped", "failure"}
 
 
-@pytest.fixture(scope="module", autouse=True)
-def isolated_cache(tmp_path_factory):
-    """Keep keto's rebuildable files (part meshes, V-HACD results) out of the user's home."""
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("KETO_CACHE_DIR", str(tmp_path_factory.mktemp("keto-cache")))
-        yield
-
-
 def one_error_line(capsys) -> str:
     """stderr holds exactly one line, ``keto: error: ...``, and no traceback."""
     err = capsys.readouterr().err

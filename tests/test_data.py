@@ -24,14 +24,6 @@ from keto.evaluation import EvalConfig, Runner
 SEED = 10  # the fixture dataset's first seed
 
 
-@pytest.fixture(scope="module", autouse=True)
-def isolated_cache(tmp_path_factory):
-    """Keep keto's rebuildable files out of the user's home (worker processes inherit it)."""
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("KETO_CACHE_DIR", str(tmp_path_factory.mktemp("keto-cache")))
-        yield
-
-
 @pytest.fixture(scope="module")
 def oracle_ds(tmp_path_factory, isolated_cache):
     """4 oracle episodes (seeds 10-13), 2 workers."""

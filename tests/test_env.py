@@ -30,14 +30,6 @@ from keto.tools import builtin_set, export_tool, load_mesh, load_urdf
 SURFACE_TOLERANCE = 0.005
 
 
-@pytest.fixture(scope="module", autouse=True)
-def isolated_cache(tmp_path_factory):
-    """Keep keto's rebuildable files (part meshes) out of the user's home, for subprocesses too."""
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("KETO_CACHE_DIR", str(tmp_path_factory.mktemp("keto-cache")))
-        yield
-
-
 @pytest.fixture(scope="module")
 def hammer_env():
     env = KetoEnv("hammer", "test/hammer")

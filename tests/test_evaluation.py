@@ -18,14 +18,6 @@ Z95 = 1.959963984540054  # the 97.5 % quantile of the standard normal
 Z2 = Z95 * Z95  # 3.841458820694124
 
 
-@pytest.fixture(scope="module", autouse=True)
-def isolated_cache(tmp_path_factory):
-    """Keep keto's rebuildable files out of the user's home (worker processes inherit it)."""
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("KETO_CACHE_DIR", str(tmp_path_factory.mktemp("keto-cache")))
-        yield
-
-
 def replayable(records: list[dict]) -> list[dict]:
     """Records without their wall-clock fields, which differ from run to run."""
     return [{k: v for k, v in r.items() if k not in ("seconds", "timings")} for r in records]

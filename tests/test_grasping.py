@@ -19,14 +19,6 @@ FINGERTIP = 0.011
 HAND_UNDERSIDE = 0.035
 
 
-@pytest.fixture(scope="module", autouse=True)
-def isolated_cache(tmp_path_factory):
-    """Keep keto's rebuildable files (part meshes) out of the user's home."""
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("KETO_CACHE_DIR", str(tmp_path_factory.mktemp("keto-cache")))
-        yield
-
-
 def _scenes(tools: str) -> list[tuple[np.ndarray, np.ndarray, str]]:
     """(cloud, dense true surface in the world, tool name) for the first seeds of a set."""
     env = KetoEnv("push", tools)

@@ -27,14 +27,6 @@ NET = NetConfig(widths=(16, 32), latent=2, hidden=32, neighbours=8, points=64)
 ANGLES = [np.pi / 2, np.pi, -np.pi / 2, 0.7, -2.3, 3.0]
 
 
-@pytest.fixture(scope="module", autouse=True)
-def isolated_cache(tmp_path_factory):
-    """Keep keto's rebuildable files (part meshes, V-HACD results) out of the user's home."""
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("KETO_CACHE_DIR", str(tmp_path_factory.mktemp("keto-cache")))
-        yield
-
-
 # ------------------------------------------------------------------------------------ helpers
 
 def place(points: np.ndarray, yaw: float, t) -> np.ndarray:

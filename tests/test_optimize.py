@@ -386,3 +386,13 @@ def test_solvers_print_nothing(capfd):
     assert a.solver == "active-set" and b.solver == "clarabel"
     out, err = capfd.readouterr()
     assert out == "" and err == ""
+
+
+def test_keypoints_to_pose_is_the_unconstrained_solution():
+    kp = Keypoints(np.array([0.4, -0.2, 0.02]), 0.3, np.array([0.55, -0.1, 0.02]), np.array([0.58, -0.06, 0.02]))
+    target, receiver = np.array([0.74, 0.1, 0.02]), np.array([0.84, 0.1, 0.02])
+    xy, yaw = keypoints_to_pose(kp, target, receiver)
+    sol = solve_pose(kp, target, receiver)
+    np.testing.assert_allclose(xy, sol.grasp_xy)
+    assert yaw == sol.yaw
+    assert sol.residual < 1e-9 and sol.misalignment < 1e-7

@@ -22,14 +22,6 @@ TARGET_YAW = np.radians(20)
 TARGET_AT = (0.5, 0.1)
 
 
-@pytest.fixture(scope="module", autouse=True)
-def isolated_cache(tmp_path_factory):
-    """Keep keto's rebuildable files (part meshes) out of the user's home."""
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("KETO_CACHE_DIR", str(tmp_path_factory.mktemp("keto-cache")))
-        yield
-
-
 def tool_cloud(handle: float, head: float, offset: float, rng: np.random.Generator, n: int = 1024) -> np.ndarray:
     """A T-ish tool in its own frame: handle along +x from the origin, head across its end."""
     k = int(n * handle / (handle + head))

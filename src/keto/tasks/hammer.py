@@ -17,7 +17,6 @@ iterations (``measured-here.md`` section 8.1).
 
 from __future__ import annotations
 
-import numpy as np
 
 from keto.sim.pybullet import Sim, p
 from keto.tasks.base import Task
