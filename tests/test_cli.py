@@ -12,20 +12,13 @@ import pytest
 import trimesh
 
 from keto.cli import main
+from conftest import one_error_line
 
 RESULT_KEYS = {"task", "policy", "tools", "episodes", "successes", "success_rate", "ci95", "grasp_success_rate",
                "episodes_per_second", "records"}
 RECORD_KEYS = {"seed", "tool", "success", "grasped", "failure"}
 
 
-def one_error_line(capsys) -> str:
-    """stderr holds exactly one line, ``keto: error: ...``, and no traceback."""
-    err = capsys.readouterr().err
-    lines = err.splitlines()
-    assert len(lines) == 1, err
-    assert lines[0].startswith("keto: error: "), err
-    assert "Traceback" not in err
-    return lines[0]
 
 
 # ------------------------------------------------------------------------------------ evaluate

@@ -20,6 +20,7 @@ from keto.models.frame import SCALE
 from keto.models.generator import triples_to_canonical, triples_to_world
 from keto.tools import builtin_set
 from keto.training import TrainConfig, Trainer, TrialData, roc_auc
+from conftest import one_error_line
 
 torch.set_num_threads(1)
 
@@ -96,13 +97,6 @@ def assert_same_weights(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) 
     assert not different, f"{len(different)} tensors differ, e.g. {different[0]}"
 
 
-def one_error_line(capsys) -> str:
-    err = capsys.readouterr().err
-    lines = err.splitlines()
-    assert len(lines) == 1, err
-    assert lines[0].startswith("keto: error: "), err
-    assert "Traceback" not in err
-    return lines[0]
 
 
 @pytest.fixture(scope="module")
