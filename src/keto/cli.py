@@ -61,7 +61,7 @@ def _output_file(path: str) -> Path:
 
 
 def _policy_options(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--checkpoint", default=None, help="model folder for --policy keto (default: shipped)")
+    parser.add_argument("--checkpoint", default=None, help="model folder for --policy keto (default: shipped) or template library for --policy template")
     parser.add_argument("--explore", type=float, default=0.0,
                         help="keto policy: probability of trying a lower-ranked candidate")
 
@@ -73,7 +73,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     ev = sub.add_parser("evaluate", help="run episodes of a task with a policy and report the success rate")
     ev.add_argument("--task", default="hammer", help="hammer, push, reach or pull")
-    ev.add_argument("--policy", default="oracle", help="noop, random, heuristic, oracle or keto")
+    ev.add_argument("--policy", default="oracle", help="noop, random, heuristic, oracle, keto or template")
     ev.add_argument("--tools", default="test/hammer", help="built-in set (test/hammer, ...) or a folder of tools")
     ev.add_argument("--episodes", type=_positive("--episodes"), default=100)
     ev.add_argument("--seed", type=_non_negative("--seed"), default=0)
@@ -112,7 +112,7 @@ def build_parser() -> argparse.ArgumentParser:
     col = sub.add_parser("collect", help="run episodes and store observations, keypoints, actions and outcomes "
                                          "(HDF5 shards; rerun the same command to resume)")
     col.add_argument("--task", default="hammer", help="hammer, push, reach or pull")
-    col.add_argument("--policy", default="oracle", help="noop, random, heuristic, oracle or keto")
+    col.add_argument("--policy", default="oracle", help="noop, random, heuristic, oracle, keto or template")
     col.add_argument("--tools", default="test/hammer", help="built-in set (test/hammer, ...) or a folder of tools")
     col.add_argument("--episodes", type=_positive("--episodes"), default=100, help="seeds SEED .. SEED+EPISODES-1")
     col.add_argument("--seed", type=_non_negative("--seed"), default=0)
