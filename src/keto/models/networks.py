@@ -77,7 +77,7 @@ class PointNet(nn.Module):
 
     def forward(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         per_point = self.shared(points)
-        return per_point, per_point.max(dim=1).values
+        return per_point, per_point.amax(dim=1)
 
 
 class KeypointCVAE(nn.Module):
@@ -140,8 +140,10 @@ class KeypointEvaluator(nn.Module):
         dist = torch.cdist(centre[..., :2], points[..., :2])  # (B, C, N)
         index = dist.topk(k, dim=-1, largest=False).indices  # (B, C, k)
         b, c, _ = index.shape
-        flat = index.reshape(b, c * k, 1).expand(-1, -1, projected.shape[-1])
-        pooled = torch.gather(projected, 1, flat).reshape(b, c, k, -1).max(dim=2).values
+        n, f = projected.shape[1], projected.shape[2]
+        # row lookup by index_select: no (B, C*k, F) index tensor to build, unlike gather
+        rows = (index + torch.arange(b).view(b, 1, 1) * n).reshape(-1)
+        pooled = torch.index_select(projected.reshape(b * n, f), 0, rows).reshape(b, c, k, f).amax(dim=2)
         linear = self.local[0]
         return torch.relu(pooled - centre @ linear.weight[:, -3:].T + linear.bias)
 
