@@ -61,7 +61,9 @@ def _output_file(path: str) -> Path:
 
 
 def _policy_options(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--checkpoint", default=None, help="model folder for --policy keto (default: shipped) or template library for --policy template")
+    parser.add_argument("--checkpoint", default=None,
+                        help="--policy keto: model folder (default: the shipped model); "
+                             "--policy template: template library (.npz) or dataset folders")
     parser.add_argument("--explore", type=float, default=0.0,
                         help="keto policy: probability of trying a lower-ranked candidate")
 
