@@ -63,7 +63,8 @@ def _output_file(path: str) -> Path:
 def _policy_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", default=None,
                         help="--policy keto: model folder (default: the shipped model); "
-                             "--policy template: template library (.npz) or dataset folders")
+                             "--policy template: template library (.npz) or dataset folders; "
+                             "--policy end-to-end: model folder")
     parser.add_argument("--explore", type=float, default=0.0,
                         help="keto policy: probability of trying a lower-ranked candidate")
 
@@ -75,7 +76,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     ev = sub.add_parser("evaluate", help="run episodes of a task with a policy and report the success rate")
     ev.add_argument("--task", default="hammer", help="hammer, push, reach or pull")
-    ev.add_argument("--policy", default="oracle", help="noop, random, heuristic, oracle, keto or template")
+    ev.add_argument("--policy", default="oracle", help="noop, random, heuristic, oracle, keto, template or end-to-end")
     ev.add_argument("--tools", default="test/hammer", help="built-in set (test/hammer, ...) or a folder of tools")
     ev.add_argument("--episodes", type=_positive("--episodes"), default=100)
     ev.add_argument("--seed", type=_non_negative("--seed"), default=0)
@@ -114,7 +115,7 @@ def build_parser() -> argparse.ArgumentParser:
     col = sub.add_parser("collect", help="run episodes and store observations, keypoints, actions and outcomes "
                                          "(HDF5 shards; rerun the same command to resume)")
     col.add_argument("--task", default="hammer", help="hammer, push, reach or pull")
-    col.add_argument("--policy", default="oracle", help="noop, random, heuristic, oracle, keto or template")
+    col.add_argument("--policy", default="oracle", help="noop, random, heuristic, oracle, keto, template or end-to-end")
     col.add_argument("--tools", default="test/hammer", help="built-in set (test/hammer, ...) or a folder of tools")
     col.add_argument("--episodes", type=_positive("--episodes"), default=100, help="seeds SEED .. SEED+EPISODES-1")
     col.add_argument("--seed", type=_non_negative("--seed"), default=0)
@@ -135,6 +136,8 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--iterations", type=_positive("--iterations"), default=3000)
     tr.add_argument("--seed", type=_non_negative("--seed"), default=0)
     tr.add_argument("--preset", default="default", help="default (fast on a CPU) or paper")
+    tr.add_argument("--model", default="keto", choices=("keto", "end-to-end"),
+                    help="what to train: the keypoint generator or the End-to-End baseline")
     tr.add_argument("--resume", action="store_true", help="continue the run in --out")
     tr.add_argument("--quiet", action="store_true")
 
@@ -250,9 +253,19 @@ def _cmd_train(args: argparse.Namespace) -> int:
         raise KetoError(f"--resume: {args.out} holds no training run")
     if not args.resume and (args.out / "model.safetensors").exists():
         raise KetoError(f"{args.out} already holds a model; pass --resume to continue it or choose another --out")
-    data = load_trials(list(args.data))
-    trainer = Trainer(config, data, args.out, meta={"data": [str(d) for d in args.data], "trials": len(data)})
-    metrics = trainer.run(progress=not args.quiet, resume=args.resume)
+    meta_of = lambda data: {"data": [str(d) for d in args.data], "trials": len(data)}  # noqa: E731
+    if args.model == "end-to-end":
+        from keto.models.action_net import ActionTrainer, load_action_trials
+
+        if args.resume:
+            raise KetoError("--resume is not supported for --model end-to-end yet")
+        data = load_action_trials(list(args.data))
+        trainer = ActionTrainer(config, data, args.out, meta=meta_of(data))
+        metrics = trainer.run()
+    else:
+        data = load_trials(list(args.data))
+        trainer = Trainer(config, data, args.out, meta=meta_of(data))
+        metrics = trainer.run(progress=not args.quiet, resume=args.resume)
     shown = ", ".join(f"{k} {v:.3f}" for k, v in metrics.items() if k.startswith("val_"))
     print(f"trained {args.task} for {trainer.iteration} iterations on {len(data)} trials "
           f"({int(data.success.sum())} successes): {shown or 'no validation split'}; checkpoint in {args.out}")

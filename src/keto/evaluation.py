@@ -70,8 +70,8 @@ class EvalConfig:
             raise KetoError(f"--seed must be non-negative, got {self.seed}")
         if not 0.0 <= self.explore <= 1.0:
             raise KetoError(f"--explore must be within [0, 1], got {self.explore}")
-        if self.checkpoint is not None and self.policy not in ("keto", "template"):
-            raise KetoError(f"--checkpoint is for the keto and template policies, not {self.policy!r}")
+        if self.checkpoint is not None and self.policy not in ("keto", "template", "end-to-end"):
+            raise KetoError(f"--checkpoint is for the keto, template and end-to-end policies, not {self.policy!r}")
 
 
 def policy_rng(seed: int) -> np.random.Generator:

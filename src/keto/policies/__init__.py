@@ -9,7 +9,7 @@ from keto.policies.noop import NoopPolicy
 from keto.policies.oracle import OraclePolicy
 from keto.policies.random import RandomPolicy
 
-POLICIES = ("noop", "random", "heuristic", "oracle", "keto", "template")
+POLICIES = ("noop", "random", "heuristic", "oracle", "keto", "template", "end-to-end")
 
 
 def make_policy(name: str, task: str, checkpoint: str | None = None, explore: float = 0.0) -> Policy:
@@ -37,6 +37,12 @@ def make_policy(name: str, task: str, checkpoint: str | None = None, explore: fl
         if checkpoint is None:
             raise KetoError("the template policy needs a library: --checkpoint LIBRARY.npz or a dataset folder")
         return TemplatePolicy(task, checkpoint)
+    if name == "end-to-end":
+        from keto.policies.end_to_end import EndToEndPolicy
+
+        if checkpoint is None:
+            raise KetoError("the end-to-end policy needs a model: --checkpoint FOLDER (from keto train --model end-to-end)")
+        return EndToEndPolicy(task, checkpoint, explore=explore)
     raise KetoError(f"unknown policy {name!r} (expected one of {', '.join(POLICIES)})")
 
 
