@@ -31,7 +31,6 @@ back wrapped to (-pi, pi]).
 from __future__ import annotations
 
 import hashlib
-import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -40,8 +39,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from keto import __version__
 from keto.errors import KetoError
+from keto.models.checkpoint import CANDIDATES, ModelPair
 from keto.models.frame import SCALE, CanonicalFrame
 from keto.models.networks import KeypointEvaluator, NetConfig, PointNet, mlp
 
@@ -158,10 +157,8 @@ class ActionEvaluator(nn.Module):
 
 
 # ------------------------------------------------------------------------------------- generator
-CANDIDATES = 256
 FORMAT = "keto-action-generator"
 FORMAT_VERSION = 1
-_RESERVED = ("format", "format_version", "keto_version", "task", "network", "frame_scale", "candidates")
 
 
 @dataclass
@@ -172,25 +169,16 @@ class ScoredActions:
     scores: np.ndarray  # (C,) probability of success
 
 
-class ActionGenerator:
+class ActionGenerator(ModelPair):
     """A task's action CVAE + evaluator pair with their config (the End-to-End baseline's model)."""
 
-    def __init__(self, task: str, config: NetConfig | None = None, meta: dict[str, Any] | None = None) -> None:
-        self.task = task
-        self.config = config or NetConfig()
-        self.cvae = ActionCVAE(self.config)
-        self.evaluator = ActionEvaluator(self.config)
-        self.meta = dict(meta or {})
+    FORMAT = FORMAT
+    FORMAT_VERSION = FORMAT_VERSION
+    KIND = "keto action generator (End-to-End baseline)"
+    CVAE = ActionCVAE
+    EVALUATOR = ActionEvaluator
 
     # -- inference ------------------------------------------------------------------------------------
-    def prepare(self, points: np.ndarray, rng: np.random.Generator) -> tuple[CanonicalFrame, torch.Tensor]:
-        points = np.asarray(points, dtype=np.float64)
-        frame = CanonicalFrame.of(points)
-        n = self.config.points
-        index = rng.choice(len(points), size=n, replace=len(points) < n)
-        canon = torch.as_tensor(frame.to_canonical(points[index]), dtype=torch.float32)
-        return frame, canon.unsqueeze(0)
-
     @torch.no_grad()
     def propose(self, points: np.ndarray, target: np.ndarray, receiver: np.ndarray,
                 rng: np.random.Generator, count: int = CANDIDATES) -> ScoredActions:
@@ -217,82 +205,6 @@ class ActionGenerator:
         rel = torch.as_tensor(action_to_relative(frame, actions, target, receiver), dtype=torch.float32)
         self.evaluator.eval()
         return torch.sigmoid(self.evaluator(canon, rel.unsqueeze(0))[0]).double().numpy()
-
-    # -- checkpoints ----------------------------------------------------------------------------------
-    def state(self) -> dict[str, torch.Tensor]:
-        out = {f"cvae.{k}": v for k, v in self.cvae.state_dict().items()}
-        out.update({f"evaluator.{k}": v for k, v in self.evaluator.state_dict().items()})
-        return {k: v.detach().contiguous() for k, v in out.items()}
-
-    def save(self, folder: Path) -> Path:
-        from safetensors.torch import save_file
-
-        folder = Path(folder)
-        folder.mkdir(parents=True, exist_ok=True)
-        config = {"format": FORMAT, "format_version": FORMAT_VERSION, "keto_version": __version__,
-                  "task": self.task, "network": self.config.to_dict(), "frame_scale": SCALE,
-                  "candidates": CANDIDATES, **self.meta}
-        tmp = folder / "model.safetensors.tmp"
-        save_file(self.state(), str(tmp))
-        tmp.replace(folder / "model.safetensors")
-        (folder / "config.json").write_text(json.dumps(config, indent=2) + "\n")
-        return folder
-
-    @staticmethod
-    def load(folder: Path, task: str | None = None) -> ActionGenerator:
-        """Load and validate a checkpoint folder; any problem is a one-line :class:`KetoError`."""
-        from safetensors import SafetensorError
-        from safetensors.torch import load_file
-
-        folder = Path(folder)
-        config_path, weights_path = folder / "config.json", folder / "model.safetensors"
-        if not folder.is_dir():
-            raise KetoError(f"checkpoint {folder} is not a folder (expected config.json + model.safetensors)")
-        for path in (config_path, weights_path):
-            if not path.is_file():
-                raise KetoError(f"checkpoint {folder}: {path.name} is missing")
-        try:
-            config = json.loads(config_path.read_text())
-        except (json.JSONDecodeError, UnicodeDecodeError) as err:
-            raise KetoError(f"checkpoint {config_path}: not valid JSON "
-                            f"({err.msg if hasattr(err, 'msg') else str(err).splitlines()[0]})") from None
-        if not isinstance(config, dict) or config.get("format") != FORMAT:
-            raise KetoError(f"checkpoint {config_path}: not a keto action generator (End-to-End baseline)")
-        if config.get("format_version") != FORMAT_VERSION:
-            raise KetoError(f"checkpoint {config_path}: format version {config.get('format_version')} "
-                            f"is not {FORMAT_VERSION}")
-        if config.get("frame_scale") != SCALE:
-            raise KetoError(f"checkpoint {config_path}: frame scale {config.get('frame_scale')} is not {SCALE}")
-        if not isinstance(config.get("task"), str):
-            raise KetoError(f"checkpoint {config_path}: no task named")
-        if task is not None and config["task"] != task:
-            raise KetoError(f"checkpoint {folder} is for task {config['task']!r}, not {task!r}")
-        try:
-            net = NetConfig.from_dict(config["network"])
-        except (KeyError, TypeError, ValueError) as err:
-            raise KetoError(f"checkpoint {config_path}: bad network config ({str(err).splitlines()[0]})") from None
-        model = ActionGenerator(config["task"], net, {k: v for k, v in config.items() if k not in _RESERVED})
-        try:
-            tensors = load_file(str(weights_path))
-        except (SafetensorError, OSError, ValueError) as err:
-            raise KetoError(f"checkpoint {weights_path}: unreadable weights ({str(err).splitlines()[0]})") from None
-        expected = model.state()
-        missing = sorted(set(expected) - set(tensors))
-        extra = sorted(set(tensors) - set(expected))
-        if missing or extra:
-            raise KetoError(f"checkpoint {weights_path}: tensors do not match the config "
-                            f"({len(missing)} missing, {len(extra)} unexpected, e.g. {(missing or extra)[0]})")
-        for key, value in tensors.items():
-            if value.shape != expected[key].shape:
-                raise KetoError(f"checkpoint {weights_path}: {key} has shape {tuple(value.shape)}, "
-                                f"the config needs {tuple(expected[key].shape)}")
-            if value.dtype != expected[key].dtype:
-                raise KetoError(f"checkpoint {weights_path}: {key} is {value.dtype}, not {expected[key].dtype}")
-            if not torch.isfinite(value).all():
-                raise KetoError(f"checkpoint {weights_path}: {key} holds NaN or infinite values")
-        model.cvae.load_state_dict({k[5:]: v for k, v in tensors.items() if k.startswith("cvae.")})
-        model.evaluator.load_state_dict({k[10:]: v for k, v in tensors.items() if k.startswith("evaluator.")})
-        return model
 
 
 # -------------------------------------------------------------------------------------- training
