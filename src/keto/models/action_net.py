@@ -42,7 +42,7 @@ from torch import nn
 from keto.errors import KetoError
 from keto.models.checkpoint import CANDIDATES, ModelPair
 from keto.models.frame import SCALE, CanonicalFrame
-from keto.models.networks import KeypointEvaluator, NetConfig, PointNet, mlp
+from keto.models.networks import ConditionalVAE, KeypointEvaluator, NetConfig, PointNet, mlp
 
 if TYPE_CHECKING:
     from keto.training import TrainConfig
@@ -100,38 +100,13 @@ def normalise_angles(action: torch.Tensor) -> torch.Tensor:
     return torch.cat([action[..., 0:3], g, action[..., 5:7], f], dim=-1)
 
 
-class ActionCVAE(nn.Module):
-    def __init__(self, config: NetConfig) -> None:
-        super().__init__()
-        self.config = config
-        f, h, z = config.widths[-1], config.hidden, config.latent
-        self.backbone = PointNet(config.widths)
-        self.encoder = mlp([f + ACTION, h, h, 2 * z])
-        self.decoder = mlp([f + z, h, h, ACTION])
+class ActionCVAE(ConditionalVAE):
+    """Relative actions (9 numbers, two of them (cos, sin) pairs)."""
 
-    def encode(self, feature: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        mu, log_var = self.encoder(torch.cat([feature, action], dim=-1)).chunk(2, dim=-1)
-        return mu, log_var.clamp(-10, 10)
+    SIZE = ACTION
 
-    def decode(self, feature: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
-        return normalise_angles(self.decoder(torch.cat([feature, z], dim=-1)))
-
-    def loss(self, points: torch.Tensor, action: torch.Tensor, kl_weight: float,
-             generator: torch.Generator | None = None) -> tuple[torch.Tensor, dict]:
-        _, feature = self.backbone(points)
-        mu, log_var = self.encode(feature, action)
-        eps = torch.randn(mu.shape, generator=generator, dtype=mu.dtype)
-        recon = self.decode(feature, mu + eps * (0.5 * log_var).exp())
-        l1 = (recon - action).abs().sum(dim=-1).mean()
-        kl = 0.5 * (mu.pow(2) + log_var.exp() - log_var - 1).sum(dim=-1).mean()
-        return l1 + kl_weight * kl, {"reconstruction": float(l1.detach()), "kl": float(kl.detach())}
-
-    @torch.no_grad()
-    def sample(self, points: torch.Tensor, count: int, generator: torch.Generator) -> torch.Tensor:
-        """(count, 9) candidate relative actions for one cloud (1, N, 3)."""
-        _, feature = self.backbone(points)
-        z = torch.randn(count, self.config.latent, generator=generator)
-        return self.decode(feature.expand(count, -1), z)
+    def finish(self, out: torch.Tensor) -> torch.Tensor:
+        return normalise_angles(out)
 
 
 class ActionEvaluator(nn.Module):

@@ -80,42 +80,61 @@ class PointNet(nn.Module):
         return per_point, per_point.amax(dim=1)
 
 
-class KeypointCVAE(nn.Module):
+class ConditionalVAE(nn.Module):
+    """A CVAE over ``SIZE``-number vectors conditioned on the cloud's PointNet feature.
+
+    Subclasses set ``SIZE`` and ``finish`` (what makes a raw decoder output valid, such as
+    normalising a direction); the keypoint generator and the End-to-End baseline share the rest.
+    """
+
+    SIZE: int = TRIPLE
+
     def __init__(self, config: NetConfig) -> None:
         super().__init__()
         self.config = config
         f, h, z = config.widths[-1], config.hidden, config.latent
         self.backbone = PointNet(config.widths)
-        self.encoder = mlp([f + TRIPLE, h, h, 2 * z])
-        self.decoder = mlp([f + z, h, h, TRIPLE])
+        self.encoder = mlp([f + self.SIZE, h, h, 2 * z])
+        self.decoder = mlp([f + z, h, h, self.SIZE])
 
-    def encode(self, feature: torch.Tensor, triple: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        mu, log_var = self.encoder(torch.cat([feature, triple], dim=-1)).chunk(2, dim=-1)
+    def finish(self, out: torch.Tensor) -> torch.Tensor:
+        return out
+
+    def encode(self, feature: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        mu, log_var = self.encoder(torch.cat([feature, target], dim=-1)).chunk(2, dim=-1)
         return mu, log_var.clamp(-10, 10)
 
     def decode(self, feature: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
-        out = self.decoder(torch.cat([feature, z], dim=-1))
-        effect = nn.functional.normalize(out[..., 6:8], dim=-1)
-        return torch.cat([out[..., :6], effect], dim=-1)
+        return self.finish(self.decoder(torch.cat([feature, z], dim=-1)))
 
-    def loss(self, points: torch.Tensor, triple: torch.Tensor, kl_weight: float,
+    def loss(self, points: torch.Tensor, target: torch.Tensor, kl_weight: float,
              generator: torch.Generator | None = None) -> tuple[torch.Tensor, dict]:
         _, feature = self.backbone(points)
-        mu, log_var = self.encode(feature, triple)
+        mu, log_var = self.encode(feature, target)
         # the noise comes from the trainer's own generator, which a resumed run restores
         eps = torch.randn(mu.shape, generator=generator, dtype=mu.dtype)
         z = mu + eps * (0.5 * log_var).exp()
         recon = self.decode(feature, z)
-        l1 = (recon - triple).abs().sum(dim=-1).mean()
+        l1 = (recon - target).abs().sum(dim=-1).mean()
         kl = 0.5 * (mu.pow(2) + log_var.exp() - log_var - 1).sum(dim=-1).mean()
         return l1 + kl_weight * kl, {"reconstruction": float(l1.detach()), "kl": float(kl.detach())}
 
     @torch.no_grad()
     def sample(self, points: torch.Tensor, count: int, generator: torch.Generator) -> torch.Tensor:
-        """(count, 8) candidate triples for one cloud (1, N, 3)."""
+        """(count, SIZE) candidates for one cloud (1, N, 3)."""
         _, feature = self.backbone(points)
         z = torch.randn(count, self.config.latent, generator=generator)
         return self.decode(feature.expand(count, -1), z)
+
+
+class KeypointCVAE(ConditionalVAE):
+    """Keypoint triples: grasp (3), function (3), unit effect direction (2)."""
+
+    SIZE = TRIPLE
+
+    def finish(self, out: torch.Tensor) -> torch.Tensor:
+        effect = nn.functional.normalize(out[..., 6:8], dim=-1)
+        return torch.cat([out[..., :6], effect], dim=-1)
 
 
 class KeypointEvaluator(nn.Module):
