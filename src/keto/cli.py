@@ -95,15 +95,34 @@ def build_parser() -> argparse.ArgumentParser:
     show = tsub.add_parser("show", help="print a table of the tools in a spec")
     show.add_argument("spec")
 
-    ren = sub.add_parser("render", help="draw an episode's keypoints on the top-down view (and record a clip)")
-    ren.add_argument("--task", default="hammer")
-    ren.add_argument("--policy", default="heuristic")
-    ren.add_argument("--tools", default="test/hammer")
-    ren.add_argument("--seed", type=_non_negative("--seed"), default=0)
+    ren = sub.add_parser("render", help="draw an episode's keypoints on the top-down view (and record a clip), "
+                                         "replay an episode of a results JSON, or draw a keypoint grid")
+    ren.add_argument("--task", default=None, help="hammer, push, reach or pull (default hammer)")
+    ren.add_argument("--policy", default=None, help="default heuristic; with --grid keto")
+    ren.add_argument("--tools", default=None, help="built-in set or folder of tools (default test/hammer)")
+    ren.add_argument("--seed", type=_non_negative("--seed"), default=None,
+                     help="env seed (default 0); with --grid the first row's, row i uses SEED+i")
     ren.add_argument("--tool-index", type=_non_negative("--tool-index"), default=None,
                      help="which tool of the spec (default: drawn from the seed)")
+    ren.add_argument("--layout", default=None, help="fixed (default) or random")
+    ren.add_argument("--checkpoint", default=None,
+                     help="model for --policy keto, template or end-to-end; with --grid one folder per task "
+                          "as TASK=FOLDER,TASK=FOLDER (default: the shipped models)")
+    ren.add_argument("--explore", type=float, default=None, help="keto policy: probability of a lower-ranked candidate")
+    ren.add_argument("--from", dest="from_json", type=Path, default=None, metavar="RESULTS.json",
+                     help="replay an episode of a results JSON of keto evaluate --json (its task, policy, "
+                          "checkpoint, tools, layout and seed) and check its outcome against the record")
+    ren.add_argument("--episode", type=_non_negative("--episode"), default=None,
+                     help="with --from: the episode's index in the run")
+    ren.add_argument("--grid", action="store_true",
+                     help="a keypoint grid: --count tools (rows) x --tasks (columns); a JSON of every cell's "
+                          "keypoints goes next to the PNG")
+    ren.add_argument("--tasks", default=None, help="with --grid: comma-separated tasks (default hammer,push,reach)")
+    ren.add_argument("--count", type=_positive("--count"), default=None,
+                     help="with --grid: rows, one tool each (tool i mod len(tools); default 4)")
     ren.add_argument("--out", type=_output_file, required=True, help="PNG path")
-    ren.add_argument("--video", type=_output_file, default=None, help="GIF (or MP4) of the episode")
+    ren.add_argument("--video", type=_output_file, default=None,
+                     help="GIF (or MP4, needs imageio-ffmpeg) of the episode")
 
     bench = sub.add_parser("bench", help="time episodes and print where the time goes")
     bench.add_argument("--task", default="hammer")
@@ -153,6 +172,28 @@ def build_parser() -> argparse.ArgumentParser:
     ss.add_argument("--out", required=True, type=Path)
     ss.add_argument("--quiet", action="store_true")
 
+    bm = sub.add_parser("benchmark", help="the paper's evaluation: train what is missing, run every task x tool family "
+                                          "x method cell, write results.json, report.md/html and the figures "
+                                          "(rerun the same command to resume)")
+    bm.add_argument("--tasks", default="hammer,push,reach", help="comma-separated tasks")
+    bm.add_argument("--methods", default="heuristic,template,end-to-end,keto",
+                    help="comma-separated methods (add oracle for the upper bound)")
+    bm.add_argument("--families", default="hammer,other", help="comma-separated test tool families")
+    bm.add_argument("--episodes", type=_positive("--episodes"), default=200, help="episodes per cell")
+    bm.add_argument("--confusion-episodes", type=_positive("--confusion-episodes"), default=None,
+                    help="episodes per cross-category cell (default: --episodes)")
+    bm.add_argument("--no-confusion", action="store_true", help="skip the cross-category experiment")
+    bm.add_argument("--seed", type=_non_negative("--seed"), default=0, help="seed of test episode 0")
+    bm.add_argument("--workers", type=_positive("--workers"), default=2)
+    bm.add_argument("--rounds", type=_positive("--rounds"), default=3, help="self-supervised rounds per training run")
+    bm.add_argument("--episodes-per-round", type=_whole("--episodes-per-round", 2), default=400)
+    bm.add_argument("--iterations", type=_positive("--iterations"), default=2000,
+                    help="training iterations in round 1 (later rounds add half as many)")
+    bm.add_argument("--round-eval-episodes", type=_positive("--round-eval-episodes"), default=100,
+                    help="test episodes per family after each training round (the learning curve)")
+    bm.add_argument("--out", type=Path, required=True, help="benchmark folder")
+    bm.add_argument("--quiet", action="store_true", help="no progress bars")
+
     data = sub.add_parser("dataset", help="inspect or export a collected dataset")
     dsub = data.add_subparsers(dest="dataset_command", parser_class=_Parser)
     dinfo = dsub.add_parser("info", help="episodes, success rates, failure reasons, storage, corrupt parts")
@@ -199,21 +240,126 @@ def _cmd_tools(args: argparse.Namespace) -> int:
     return 0
 
 
+_RENDER_EPISODE_OPTIONS = ("task", "policy", "tools", "seed", "tool_index", "layout", "checkpoint", "explore")
+
+
+def _given(args: argparse.Namespace, names) -> list[str]:
+    """The options among ``names`` given on the command line, as --spelled-out."""
+    return ["--" + n.replace("_", "-") for n in names if getattr(args, n) not in (None, False)]
+
+
 def _cmd_render(args: argparse.Namespace) -> int:
     from keto.evaluation import EvalConfig
-    from keto.render import render_episode
+    from keto.render import check_clip_path, render_episode
 
-    EvalConfig(task=args.task, policy=args.policy, tools=args.tools, seed=args.seed).validate()
     if args.out.suffix.lower() != ".png":
         raise KetoError(f"--out {args.out} must be a .png file")
-    outcome = render_episode(args.task, args.policy, args.tools, args.seed, args.out, args.video, args.tool_index)
+    if args.video is not None:
+        check_clip_path(args.video)
+        if args.video.resolve() == args.out.resolve():
+            raise KetoError("--video and --out name the same file")
+    if args.grid:
+        return _render_grid(args)
+    stray = _given(args, ("tasks", "count"))
+    if stray:
+        raise KetoError(f"{stray[0]} is for --grid")
+    if args.from_json is not None:
+        return _render_from(args)
+    if args.episode is not None:
+        raise KetoError("--episode needs --from RESULTS.json (a results JSON of keto evaluate --json)")
+    config = EvalConfig(task=args.task or "hammer", policy=args.policy or "heuristic",
+                        tools=args.tools or "test/hammer", seed=0 if args.seed is None else args.seed,
+                        layout=args.layout or "fixed", checkpoint=args.checkpoint,
+                        explore=0.0 if args.explore is None else args.explore)
+    config.validate()
+    outcome = render_episode(config.task, config.policy, config.tools, config.seed, args.out, args.video,
+                             args.tool_index, layout=config.layout, checkpoint=config.checkpoint,
+                             explore=config.explore)
     status = "success" if outcome["success"] else f"failure ({outcome['failure']})"
     print(f"wrote {args.out}" + (f" and {args.video}" if args.video else "") + f": {status}")
     return 0
 
 
+def _render_from(args: argparse.Namespace) -> int:
+    """``keto render --from RESULTS.json --episode I``: replay and check one evaluated episode."""
+    from keto import __version__
+    from keto.render import episode_record, load_results, outcome_differences, replay_record
+
+    stray = _given(args, _RENDER_EPISODE_OPTIONS)
+    if stray:
+        raise KetoError(f"--from takes the task, policy, checkpoint, tools, layout and seed from the results JSON; "
+                        f"drop {stray[0]}")
+    if args.episode is None:
+        raise KetoError("--from needs --episode I (which episode of the run to replay)")
+    results = load_results(args.from_json)
+    episode_record(results, args.episode, args.from_json)  # out of range: an error before any work
+    outcome, record = replay_record(results, args.episode, args.out, args.video)
+    config = results["config"]
+    status = "success" if outcome["success"] else f"failure ({outcome['failure']})"
+    print(f"wrote {args.out}" + (f" and {args.video}" if args.video else "")
+          + f": episode {args.episode} of {config.task} / {config.policy} / {config.tools} "
+            f"(seed {config.seed + args.episode}, {outcome['tool']}): {status}")
+    diffs = outcome_differences(outcome, record)
+    if diffs:
+        recorded_by = results.get("keto_version")
+        version = f"; recorded by keto {recorded_by}, replayed by keto {__version__}" \
+            if recorded_by not in (None, __version__) else ""
+        print(f"keto: replay of episode {args.episode} differs from its record in {args.from_json}: "
+              + ", ".join(diffs) + version, file=sys.stderr)
+        return 1
+    return 0
+
+
+def _render_grid(args: argparse.Namespace) -> int:
+    """``keto render --grid``: keypoints of --count tools x --tasks, and a JSON of every cell."""
+    from keto.evaluation import EvalConfig
+    from keto.render import keypoint_grid
+    from keto.tasks import TASKS
+
+    stray = _given(args, ("task", "tool_index", "layout", "from_json", "episode", "video"))
+    if stray:
+        raise KetoError(f"--grid draws keypoints without running episodes (fixed layout); drop {stray[0]}")
+    tasks = [t.strip() for t in (args.tasks or "hammer,push,reach").split(",")]
+    for task in tasks:
+        if task not in TASKS:
+            raise KetoError(f"unknown task {task!r} in --tasks (expected some of {', '.join(TASKS)})")
+    if len(set(tasks)) < len(tasks):
+        raise KetoError(f"--tasks {args.tasks} names a task twice")
+    checkpoints = _grid_checkpoints(args.checkpoint, tasks)
+    policy, tools = args.policy or "keto", args.tools or "test/hammer"
+    seed, count = 0 if args.seed is None else args.seed, 4 if args.count is None else args.count
+    explore = 0.0 if args.explore is None else args.explore
+    for task in tasks:
+        EvalConfig(task=task, policy=policy, tools=tools, seed=seed, checkpoint=checkpoints.get(task),
+                   explore=explore).validate()
+    doc = keypoint_grid(tasks, policy, tools, count, seed, args.out, checkpoints, explore)
+    json_path = args.out.with_suffix(".json")
+    print(f"wrote {args.out} and {json_path}: {policy} keypoints of {count} tool{'s' if count != 1 else ''} x {len(tasks)} tasks "
+          f"({', '.join(tasks)}) on {tools}, seeds {seed}-{seed + count - 1}, {len(doc['cells'])} cells")
+    return 0
+
+
+def _grid_checkpoints(text: str | None, tasks: list[str]) -> dict[str, str]:
+    """``--checkpoint`` for a grid: TASK=FOLDER entries, or one folder when there is one task."""
+    if text is None:
+        return {}
+    if "=" not in text:
+        if len(tasks) > 1:
+            raise KetoError("--checkpoint with --grid over several tasks takes TASK=FOLDER,TASK=FOLDER "
+                            "(a model is for one task)")
+        return {tasks[0]: text}
+    checkpoints = {}
+    for entry in text.split(","):
+        task, _, folder = entry.partition("=")
+        task = task.strip()
+        if task not in tasks or not folder:
+            raise KetoError(f"--checkpoint entry {entry!r} is not TASK=FOLDER for a task in --tasks")
+        checkpoints[task] = folder
+    return checkpoints
+
+
 def _cmd_bench(args: argparse.Namespace) -> int:
-    from keto.benchmarks import episode_benchmark, write_json
+    from keto.timing import episode_benchmark, write_json
 
     result = episode_benchmark(args.task, args.policy, args.tools, args.episodes)
     for line in result["lines"]:
@@ -291,6 +437,27 @@ def _cmd_selfsup(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_benchmark(args: argparse.Namespace) -> int:
+    import shlex
+
+    from keto.benchmark import BenchmarkConfig, run_benchmark
+
+    if args.out.exists() and not args.out.is_dir():
+        raise KetoError(f"--out {args.out} exists and is not a folder")
+    split = lambda text: tuple(v.strip() for v in text.split(",") if v.strip())  # noqa: E731
+    config = BenchmarkConfig(out=args.out, tasks=split(args.tasks), methods=split(args.methods),
+                             families=split(args.families), episodes=args.episodes, confusion=not args.no_confusion,
+                             confusion_episodes=args.confusion_episodes or args.episodes, seed=args.seed,
+                             workers=args.workers, rounds=args.rounds, episodes_per_round=args.episodes_per_round,
+                             iterations=args.iterations, round_eval_episodes=args.round_eval_episodes)
+    result = run_benchmark(config, command=shlex.join(["keto", *args.argv]), progress=not args.quiet)
+    verdicts = [c["verdict"] for c in result["comparisons"]]
+    summary = ", ".join(f"{verdicts.count(v)} {v}" for v in ("better", "tie", "worse") if v in verdicts)
+    print(f"{len(result['cells'])} cells; KETO against the baselines: {summary or 'no comparison'}; "
+          f"report in {args.out / 'report.md'}")
+    return 0
+
+
 def _cmd_dataset(args: argparse.Namespace) -> int:
     from keto.data.store import format_info, open_dataset
 
@@ -318,12 +485,13 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
+        args.argv = list(sys.argv[1:] if argv is None else argv)  # the command line, for reports
         if args.command is None:
             parser.print_help()
             return 2
         return {"evaluate": _cmd_evaluate, "tools": _cmd_tools, "bench": _cmd_bench, "render": _cmd_render,
                 "collect": _cmd_collect, "dataset": _cmd_dataset, "train": _cmd_train,
-                "selfsup": _cmd_selfsup}[args.command](args)
+                "selfsup": _cmd_selfsup, "benchmark": _cmd_benchmark}[args.command](args)
     except KetoError as err:
         print(f"keto: error: {err}", file=sys.stderr)
         return 2

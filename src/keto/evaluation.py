@@ -156,12 +156,16 @@ def _worker_episode(index: int) -> dict[str, Any]:
     return _WORKER.episode(index)
 
 
-def run(config: EvalConfig, progress: bool = True) -> dict[str, Any]:
-    """Run every episode of ``config`` and return the result (see :func:`summarise`)."""
+def run(config: EvalConfig, progress: bool = True, start: int = 0) -> dict[str, Any]:
+    """Run episodes ``start .. config.episodes - 1`` of ``config`` and return their result (see
+    :func:`summarise`). ``start > 0`` extends an earlier run of the first ``start`` episodes: the
+    records are the ones a single run of all episodes would have made."""
     config.validate()
+    if not 0 <= start < config.episodes:
+        raise KetoError(f"start must be within [0, {config.episodes}), got {start}")
     runner = Runner(config)  # fails fast on a bad tool spec or policy before any worker starts
-    indices = range(config.episodes)
-    bar = _progress(config, progress)
+    indices = range(start, config.episodes)
+    bar = _progress(config, progress, len(indices))
     records: list[dict[str, Any]] = []
     start = time.perf_counter()
     if config.workers == 1:
@@ -234,8 +238,8 @@ def _plain(value: Any) -> Any:
     return value
 
 
-def _progress(config: EvalConfig, enabled: bool):
+def _progress(config: EvalConfig, enabled: bool, total: int):
     from tqdm import tqdm
 
-    return tqdm(total=config.episodes, desc=f"{config.task}/{config.policy}", unit="ep", disable=not enabled,
+    return tqdm(total=total, desc=f"{config.task}/{config.policy}", unit="ep", disable=not enabled,
                 dynamic_ncols=True, leave=False)

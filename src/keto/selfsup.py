@@ -3,7 +3,9 @@
 Round 0 collects trials with the heuristic (the paper's bootstrap). Every later round collects
 with the current model, trying a lower-ranked candidate now and then (``explore``), retrains on
 all trials so far (warm-started from the previous round's weights) and evaluates the new model on
-the held-out test tools. Trials are collected on ``train/hammer`` and ``train/other`` alike.
+the held-out test tools on both test families. Trials are collected on ``train/hammer`` and
+``train/other`` alike, or on one of them only (``families``): the cross-category experiment trains
+on hammers only or non-hammers only and tests on both.
 
 The run folder::
 
@@ -40,12 +42,14 @@ class SelfSupConfig:
         task: task name.
         out: run folder.
         rounds: collection rounds including the heuristic round 0.
-        episodes_per_round: trials per round (split evenly over the two train families).
+        episodes_per_round: trials per round (split evenly over the train families).
         eval_episodes: test episodes per family after each round.
         workers: worker processes for collection and evaluation.
         explore: probability that the model tries a lower-ranked candidate while collecting.
         iterations: training iterations in round 1; later rounds add ``iterations // 2``.
         seed: base seed.
+        families: the train families trials are collected on (evaluation is always on both test
+            families).
     """
 
     task: str
@@ -58,12 +62,25 @@ class SelfSupConfig:
     iterations: int = 3000
     seed: int = 0
     train: TrainConfig = field(default_factory=TrainConfig)
+    families: tuple[str, ...] = FAMILIES
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d["out"] = str(self.out)
         d["train"] = self.train.to_dict()
+        d["families"] = list(self.families)
         return d
+
+    def identity(self) -> dict[str, Any]:
+        """The settings that decide the trials and models: a run folder with other settings is
+        another run. Moving the folder, the worker count and a longer schedule are not."""
+        return _identity(self.to_dict())
+
+
+def _identity(saved: dict[str, Any]) -> dict[str, Any]:
+    ident = {k: v for k, v in saved.items() if k not in ("rounds", "workers", "out")}
+    ident.setdefault("families", list(FAMILIES))  # runs written before ``families`` existed used both
+    return ident
 
 
 def load_trials(folders: list[Path]) -> TrialData:
@@ -103,22 +120,24 @@ def run_selfsup(cfg: SelfSupConfig, progress: bool = True) -> dict[str, Any]:
 
     if cfg.rounds < 1 or cfg.episodes_per_round < 2 or cfg.eval_episodes < 1:
         raise KetoError("selfsup needs rounds >= 1, episodes-per-round >= 2 and eval-episodes >= 1")
+    unknown = [f for f in cfg.families if f not in FAMILIES]
+    if not cfg.families or unknown or len(set(cfg.families)) != len(cfg.families):
+        raise KetoError(f"selfsup families must be distinct names among {', '.join(FAMILIES)}, "
+                        f"got {', '.join(cfg.families) or 'none'}")
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     saved = out / "selfsup.json"
-    identity = {k: v for k, v in cfg.to_dict().items() if k not in ("rounds", "workers")}
-    if saved.exists():
-        previous = json.loads(saved.read_text())
-        prev_identity = {k: v for k, v in previous.items() if k not in ("rounds", "workers")}
-        if prev_identity != identity:
-            raise KetoError(f"{out} holds a self-supervised run with other settings; use another --out")
+    if saved.exists() and _identity(json.loads(saved.read_text())) != cfg.identity():
+        raise KetoError(f"{out} holds a self-supervised run with other settings; use another --out")
     saved.write_text(json.dumps(cfg.to_dict(), indent=2) + "\n")
-    per_family = cfg.episodes_per_round // len(FAMILIES)
+    per_family = cfg.episodes_per_round // len(cfg.families)
     curve: list[dict[str, Any]] = []
     data_folders: list[Path] = []
     for r in range(cfg.rounds):
         checkpoint = None if r == 0 else out / f"model-{r - 1}"
-        for k, family in enumerate(FAMILIES):
+        for family in cfg.families:
+            # a family keeps its seeds whichever other families are trained alongside it
+            k = FAMILIES.index(family)
             folder = out / "data" / f"round-{r}-{family}"
             data_folders.append(folder)
             if _complete(folder, per_family):
@@ -128,6 +147,9 @@ def run_selfsup(cfg: SelfSupConfig, progress: bool = True) -> dict[str, Any]:
                 episodes=per_family, seed=cfg.seed + r * ROUND_SEED + k * (ROUND_SEED // 2), workers=cfg.workers,
                 checkpoint=None if checkpoint is None else str(checkpoint), explore=0.0 if r == 0 else cfg.explore),
                 progress=progress)
+            if not _complete(folder, per_family):
+                # training on a partial round would silently change the run; a rerun resumes the collection
+                raise KetoError(f"collecting {folder} did not finish (a worker died?); rerun the same command to resume")
         model_dir = out / f"model-{r}"
         iterations = cfg.iterations + r * (cfg.iterations // 2)
         if not _trained(model_dir, iterations):
