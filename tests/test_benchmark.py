@@ -5,7 +5,7 @@ import json
 import pytest
 from PIL import Image
 
-from keto.benchmark import BenchmarkConfig, cell_stats, compare, comparisons, plan_cells, pooled
+from keto.benchmark import BenchmarkConfig, cell_stats, compare, comparisons, mcnemar, plan_cells, pooled
 from keto.cli import main
 from keto.errors import KetoError
 from keto.evaluation import EvalConfig, run
@@ -51,21 +51,43 @@ def test_pooled_sums_cells_before_the_interval():
 def test_compare_needs_disjoint_intervals():
     assert compare({"ci95": [0.8, 0.9]}, {"ci95": [0.5, 0.79]}) == "better"
     assert compare({"ci95": [0.5, 0.79]}, {"ci95": [0.8, 0.9]}) == "worse"
-    assert compare({"ci95": [0.7, 0.9]}, {"ci95": [0.5, 0.75]}) == "tie"
+    assert compare({"ci95": [0.7, 0.9]}, {"ci95": [0.5, 0.75]}) == "overlap"
+
+
+def _paired(outcomes):
+    return [{"seed": i, "success": bool(x)} for i, x in enumerate(outcomes)]
+
+
+def test_mcnemar_counts_only_discordant_episodes():
+    # 8 episodes only the first method won, 2 only the second, 5 both, 5 neither
+    a = _paired([1] * 8 + [0] * 2 + [1] * 5 + [0] * 5)
+    b = _paired([0] * 8 + [1] * 2 + [1] * 5 + [0] * 5)
+    m = mcnemar(a, b)
+    assert (m["only_first"], m["only_second"]) == (8, 2)
+    # exact two-sided: 2 * P(X <= 2), X ~ Binomial(10, 1/2) = 2 * (1 + 10 + 45) / 1024
+    assert m["p_value"] == pytest.approx(112 / 1024)
+    assert mcnemar(a, a)["p_value"] == 1.0
+    with pytest.raises(KetoError, match="same episodes"):
+        mcnemar(a, a[:-1])
 
 
 def test_comparisons_pair_keto_with_each_baseline_of_the_same_row():
-    def cell(method, test, rate, ci):
-        return {"kind": "main", "task": "push", "method": method, "test": test, "rate": rate, "ci95": ci}
+    def cell(method, test, outcomes):
+        s = cell_stats([_record(i, bool(x)) | {"seed": i} for i, x in enumerate(outcomes)])
+        return {"kind": "main", "task": "push", "method": method, "test": test, "records":
+                [{"seed": i, "success": bool(x)} for i, x in enumerate(outcomes)], **s}
 
-    cells = [cell("keto", "hammer", 0.95, [0.9, 0.98]), cell("heuristic", "hammer", 0.5, [0.4, 0.6]),
-             cell("oracle", "hammer", 1.0, [0.98, 1.0]), cell("keto", "other", 0.6, [0.5, 0.7]),
-             cell("heuristic", "other", 0.65, [0.55, 0.75])]
+    cells = [cell("keto", "hammer", [1] * 19 + [0]), cell("heuristic", "hammer", [1] * 8 + [0] * 12),
+             cell("oracle", "hammer", [1] * 20), cell("keto", "other", [1] * 12 + [0] * 8),
+             cell("heuristic", "other", [0] * 2 + [1] * 11 + [0] * 7)]
     got = {(c["test"], c["baseline"]): c for c in comparisons(cells)}
     assert set(got) == {("hammer", "heuristic"), ("other", "heuristic")}  # the oracle is a bound, not a baseline
+    # 11 episodes only KETO won, none only the heuristic: p = 2 / 2**11
     assert got["hammer", "heuristic"]["verdict"] == "better"
-    assert got["hammer", "heuristic"]["difference"] == pytest.approx(0.45)
+    assert got["hammer", "heuristic"]["p_value"] == pytest.approx(2 / 2 ** 11)
+    assert got["hammer", "heuristic"]["difference"] == pytest.approx(0.55)
     assert got["other", "heuristic"]["verdict"] == "tie"
+    assert (got["other", "heuristic"]["keto_only"], got["other", "heuristic"]["baseline_only"]) == (2, 1)
 
 
 def test_plan_covers_every_task_family_method_and_the_confusion_cells(tmp_path):

@@ -202,16 +202,41 @@ def pooled(cells: Iterable[dict[str, Any]]) -> dict[str, Any]:
 
 
 def compare(a: dict[str, Any], b: dict[str, Any]) -> str:
-    """``better``/``worse`` when the 95 % intervals of ``a`` and ``b`` are disjoint, else ``tie``."""
+    """``better``/``worse`` when the 95 % intervals of ``a`` and ``b`` are disjoint, else ``overlap``."""
     if a["ci95"][0] > b["ci95"][1]:
         return "better"
     if a["ci95"][1] < b["ci95"][0]:
         return "worse"
-    return "tie"
+    return "overlap"
+
+
+def mcnemar(a: list[dict[str, Any]], b: list[dict[str, Any]]) -> dict[str, Any]:
+    """Exact McNemar test of two methods run on the same episodes.
+
+    Every method of a cell meets the same tools in the same poses (same seeds), so the fair test
+    compares them episode by episode: only the discordant episodes (one succeeded, the other did
+    not) carry evidence, and under "no difference" each is a fair coin. Disjoint Wilson intervals
+    are a much stricter, unpaired criterion; both are reported.
+    """
+    from scipy.stats import binomtest
+
+    by_a = {r["seed"]: bool(r["success"]) for r in a}
+    by_b = {r["seed"]: bool(r["success"]) for r in b}
+    if set(by_a) != set(by_b):
+        raise KetoError("a paired comparison needs the same episodes (seeds) for both methods")
+    only_a = sum(by_a[k] and not by_b[k] for k in by_a)
+    only_b = sum(by_b[k] and not by_a[k] for k in by_a)
+    n = only_a + only_b
+    p = 1.0 if n == 0 else float(binomtest(only_a, n, 0.5).pvalue)
+    return {"only_first": only_a, "only_second": only_b, "p_value": p}
+
+
+#: the significance level of the paired test
+ALPHA = 0.05
 
 
 def comparisons(cells: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """KETO against every other method, cell by cell of the main table."""
+    """KETO against every other method, cell by cell of the main table (paired, see :func:`mcnemar`)."""
     main = {(c["task"], c["test"], c["method"]): c for c in cells if c["kind"] == "main"}
     out = []
     for (task, test, method), keto in sorted(main.items()):
@@ -220,8 +245,14 @@ def comparisons(cells: list[dict[str, Any]]) -> list[dict[str, Any]]:
         for (t2, f2, other), c in sorted(main.items()):
             if (t2, f2) != (task, test) or other in ("keto", "oracle"):
                 continue
+            paired = mcnemar(keto["records"], c["records"])
+            verdict = "tie"
+            if paired["p_value"] < ALPHA:
+                verdict = "better" if paired["only_first"] > paired["only_second"] else "worse"
             out.append({"task": task, "test": test, "baseline": other, "keto": keto["rate"], "baseline_rate": c["rate"],
-                        "difference": keto["rate"] - c["rate"], "verdict": compare(keto, c)})
+                        "difference": keto["rate"] - c["rate"], "keto_only": paired["only_first"],
+                        "baseline_only": paired["only_second"], "p_value": paired["p_value"], "verdict": verdict,
+                        "intervals": compare(keto, c)})
     return out
 
 
@@ -632,13 +663,19 @@ def build_report(doc_data: dict[str, Any]) -> _Doc:
 
     if doc_data["comparisons"]:
         d.heading("KETO against each baseline")
-        d.para("better / worse: the 95 % intervals are disjoint; tie: they overlap (the difference may be noise).")
+        d.para(f"Every method met the same episodes, so the test is paired: an exact McNemar test on the "
+               f"episodes where exactly one of the two succeeded. better / worse: p < {ALPHA}; tie: not "
+               f"significant. The last column says whether the two Wilson intervals are also disjoint (a "
+               f"stricter, unpaired criterion).")
         counts: dict[str, int] = {}
         for c in doc_data["comparisons"]:
             counts[c["verdict"]] = counts.get(c["verdict"], 0) + 1
-        d.table(["task", "tools", "baseline", "KETO", "baseline rate", "difference", "verdict"],
+        d.table(["task", "tools", "baseline", "KETO", "baseline rate", "difference", "only KETO / only baseline",
+                 "p (McNemar)", "verdict", "intervals"],
                 [[c["task"], f"test/{c['test']}", LABELS.get(c["baseline"], c["baseline"]), _pct(c["keto"]),
-                  _pct(c["baseline_rate"]), f"{100 * c['difference']:+.1f} points", c["verdict"]]
+                  _pct(c["baseline_rate"]), f"{100 * c['difference']:+.1f} points",
+                  f"{c['keto_only']} / {c['baseline_only']}", f"{c['p_value']:.2g}", c["verdict"],
+                  "disjoint" if c["intervals"] != "overlap" else "overlap"]
                  for c in doc_data["comparisons"]])
         d.para("In total: " + ", ".join(f"{v} {k}" for k, v in sorted(counts.items())) + ".")
 
