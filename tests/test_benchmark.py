@@ -102,6 +102,10 @@ def test_plan_covers_every_task_family_method_and_the_confusion_cells(tmp_path):
         (t, m, s, f) for t in ("hammer", "reach") for m in ("keto", "template") for s in ("hammer", "other")
         for f in ("hammer", "other")}
     assert cfg.train_sets() == ["all", "hammer", "other"]
+    # the single-family runs may get fewer rounds; the main table's run keeps its own
+    cheap = BenchmarkConfig(out=tmp_path, confusion_rounds=1)
+    assert (cheap.selfsup("push", "hammer").rounds, cheap.selfsup("push", "all").rounds) == (1, 3)
+    assert cheap.selfsup("push", "other").families == ("other",)
     assert BenchmarkConfig(out=tmp_path, methods=("heuristic",), confusion=False).train_sets() == []
 
 

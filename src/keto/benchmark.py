@@ -80,6 +80,9 @@ class BenchmarkConfig:
         workers: worker processes for collection and evaluation.
         rounds, episodes_per_round, iterations, round_eval_episodes, explore, train_seed: the
             ``keto selfsup`` settings of every training run (see :class:`keto.selfsup.SelfSupConfig`).
+        confusion_rounds: rounds of the single-family runs of the cross-category experiment
+            (default: ``rounds``); fewer makes the experiment cheaper, and its models then have
+            less training than the main table's.
     """
 
     out: Path
@@ -97,6 +100,7 @@ class BenchmarkConfig:
     round_eval_episodes: int = 100
     explore: float = 0.2
     train_seed: int = 0
+    confusion_rounds: int | None = None
 
     def validate(self) -> None:
         from keto.tasks import TASKS
@@ -117,15 +121,23 @@ class BenchmarkConfig:
                                      ("--round-eval-episodes", self.round_eval_episodes, 1), ("--seed", self.seed, 0)):
             if value < minimum:
                 raise KetoError(f"{name} must be at least {minimum}, got {value}")
+        if self.confusion_rounds is not None and self.confusion_rounds < 1:
+            raise KetoError(f"--confusion-rounds must be at least 1, got {self.confusion_rounds}")
         if not 0.0 <= self.explore <= 1.0:
             raise KetoError(f"--explore must be within [0, 1], got {self.explore}")
 
     def selfsup(self, task: str, train_set: str) -> SelfSupConfig:
         """The training run of ``task`` on the training families of ``train_set``."""
-        return SelfSupConfig(task=task, out=self.out / "train" / f"{task}-{train_set}", rounds=self.rounds,
+        return SelfSupConfig(task=task, out=self.out / "train" / f"{task}-{train_set}", rounds=self.rounds_of(train_set),
                              episodes_per_round=self.episodes_per_round, eval_episodes=self.round_eval_episodes,
                              workers=self.workers, explore=self.explore, iterations=self.iterations,
                              seed=self.train_seed, families=TRAIN_SETS[train_set])
+
+    def rounds_of(self, train_set: str) -> int:
+        """Self-supervised rounds of the training run on ``train_set``."""
+        if train_set == "all" or self.confusion_rounds is None:
+            return self.rounds
+        return self.confusion_rounds
 
     @property
     def end_to_end_iterations(self) -> int:
@@ -327,12 +339,13 @@ class Benchmark:
 
         ss = self.cfg.selfsup(task, train_set)
         run_dir = Path(ss.out)
-        last = run_dir / f"model-{self.cfg.rounds - 1}"
-        if _selfsup_done(run_dir, self.cfg.rounds):
+        rounds = self.cfg.rounds_of(train_set)
+        last = run_dir / f"model-{rounds - 1}"
+        if _selfsup_done(run_dir, rounds):
             run_selfsup(ss, progress=False)  # nothing left to do, but it refuses a run with other settings
         else:
             self._timed(f"train/{task}-{train_set}/selfsup", lambda: run_selfsup(ss, progress=self.progress))
-        folders = _data_folders(run_dir, self.cfg.rounds, ss.families)
+        folders = _data_folders(run_dir, rounds, ss.families)
         models = {"keto": str(last)}
         built = lambda made: made[1]  # noqa: E731
         if "template" in self.cfg.methods or (self.cfg.confusion and train_set != "all"):
@@ -682,7 +695,9 @@ def build_report(doc_data: dict[str, Any]) -> _Doc:
     conf = [c for c in cells if c["kind"] == "confusion"]
     if conf:
         d.heading("Cross-category generalisation")
-        d.para(f"KETO and Template trained on one family of training tools only, tested on both test families "
+        rounds = cfg.get("confusion_rounds") or cfg["rounds"]
+        d.para(f"KETO and Template trained on one family of training tools only ({rounds} self-supervised rounds of "
+               f"{cfg['episodes_per_round']} trials, all on that family), tested on both test families "
                f"({cfg['confusion_episodes']} episodes per cell). The diagonal is in-category; off the diagonal the "
                f"test tools belong to a family the method never saw.")
         cby = {(c["task"], c["method"], c["train"], c["test"]): c for c in conf}
