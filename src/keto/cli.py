@@ -189,6 +189,8 @@ def build_parser() -> argparse.ArgumentParser:
     bm.add_argument("--episodes-per-round", type=_whole("--episodes-per-round", 2), default=400)
     bm.add_argument("--iterations", type=_positive("--iterations"), default=2000,
                     help="training iterations in round 1 (later rounds add half as many)")
+    bm.add_argument("--confusion-rounds", type=_positive("--confusion-rounds"), default=None,
+                    help="self-supervised rounds of the single-family runs (default: --rounds)")
     bm.add_argument("--round-eval-episodes", type=_positive("--round-eval-episodes"), default=100,
                     help="test episodes per family after each training round (the learning curve)")
     bm.add_argument("--out", type=Path, required=True, help="benchmark folder")
@@ -449,7 +451,8 @@ def _cmd_benchmark(args: argparse.Namespace) -> int:
                              families=split(args.families), episodes=args.episodes, confusion=not args.no_confusion,
                              confusion_episodes=args.confusion_episodes or args.episodes, seed=args.seed,
                              workers=args.workers, rounds=args.rounds, episodes_per_round=args.episodes_per_round,
-                             iterations=args.iterations, round_eval_episodes=args.round_eval_episodes)
+                             iterations=args.iterations, round_eval_episodes=args.round_eval_episodes,
+                             confusion_rounds=args.confusion_rounds)
     result = run_benchmark(config, command=shlex.join(["keto", *args.argv]), progress=not args.quiet)
     verdicts = [c["verdict"] for c in result["comparisons"]]
     summary = ", ".join(f"{verdicts.count(v)} {v}" for v in ("better", "tie", "worse") if v in verdicts)
