@@ -171,7 +171,28 @@ def train(tmp_path, name, seed=0):
     data = ActionData.from_arrays(*synthetic())
     config = TrainConfig(task="push", iterations=20, batch=8, seed=seed, threads=1, network=NET)
     trainer = ActionTrainer(config, data, tmp_path / name)
-    return trainer.run(), ActionGenerator.load(tmp_path / name, "push")
+    return trainer.run(progress=False), ActionGenerator.load(tmp_path / name, "push")
+
+
+def test_resumed_training_matches_a_straight_run(tmp_path):
+    data = ActionData.from_arrays(*synthetic())
+
+    def config(iterations):
+        return TrainConfig(task="push", iterations=iterations, batch=8, threads=1, network=NET, eval_every=5)
+
+    straight = ActionTrainer(config(20), data, tmp_path / "straight")
+    straight.run(progress=False)
+    ActionTrainer(config(10), data, tmp_path / "resumed").run(progress=False)
+    resumed = ActionTrainer(config(20), data, tmp_path / "resumed")
+    resumed.run(progress=False, resume=True)
+    assert resumed.iteration == 20
+    for key, value in straight.model.state().items():
+        assert torch.equal(value, resumed.model.state()[key]), key
+    rows = (tmp_path / "resumed" / "metrics.csv").read_text().splitlines()
+    assert [int(r.split(",")[0]) for r in rows[1:]] == [5, 10, 15, 20]  # one header, appended on resume
+    other = ActionData.from_arrays(*synthetic(seed=4))
+    with pytest.raises(KetoError, match="other data"):
+        ActionTrainer(config(30), other, tmp_path / "resumed").run(progress=False, resume=True)
 
 
 def test_tiny_training_is_deterministic(tmp_path):

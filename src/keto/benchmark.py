@@ -354,7 +354,8 @@ class Benchmark:
         if "end-to-end" in self.cfg.methods and train_set == "all":
             models["end-to-end"] = str(self._timed(
                 f"train/{task}-{train_set}/end-to-end",
-                lambda: _end_to_end(task, run_dir / "end-to-end", folders, self.cfg.end_to_end_iterations), built)[0])
+                lambda: _end_to_end(task, run_dir / "end-to-end", folders, self.cfg.end_to_end_iterations,
+                                   self.progress), built)[0])
         return models
 
     # -- evaluation -----------------------------------------------------------------------------
@@ -426,7 +427,7 @@ def _template_library(run_dir: Path, folders: list[Path]) -> tuple[Path, bool]:
     return path, True
 
 
-def _end_to_end(task: str, out: Path, folders: list[Path], iterations: int) -> tuple[Path, bool]:
+def _end_to_end(task: str, out: Path, folders: list[Path], iterations: int, progress: bool) -> tuple[Path, bool]:
     """The End-to-End model on the run's trials (reused when it was trained on the same trials
     for long enough), and whether it was trained now."""
     from keto.models.action_net import ActionTrainer, load_action_trials
@@ -439,7 +440,7 @@ def _end_to_end(task: str, out: Path, folders: list[Path], iterations: int) -> t
         if saved.get("data_hash") == data.digest and saved.get("iterations_done", 0) >= iterations:
             return out, False
     ActionTrainer(TrainConfig(task=task, iterations=iterations), data, out,
-                  meta={"data": [str(f) for f in folders], "trials": len(data)}).run()
+                  meta={"data": [str(f) for f in folders], "trials": len(data)}).run(progress=progress)
     return out, True
 
 

@@ -405,15 +405,12 @@ def _cmd_train(args: argparse.Namespace) -> int:
     if args.model == "end-to-end":
         from keto.models.action_net import ActionTrainer, load_action_trials
 
-        if args.resume:
-            raise KetoError("--resume is not supported for --model end-to-end yet")
         data = load_action_trials(list(args.data))
         trainer = ActionTrainer(config, data, args.out, meta=meta_of(data))
-        metrics = trainer.run()
     else:
         data = load_trials(list(args.data))
         trainer = Trainer(config, data, args.out, meta=meta_of(data))
-        metrics = trainer.run(progress=not args.quiet, resume=args.resume)
+    metrics = trainer.run(progress=not args.quiet, resume=args.resume)
     shown = ", ".join(f"{k} {v:.3f}" for k, v in metrics.items() if k.startswith("val_"))
     print(f"trained {args.task} for {trainer.iteration} iterations on {len(data)} trials "
           f"({int(data.success.sum())} successes): {shown or 'no validation split'}; checkpoint in {args.out}")

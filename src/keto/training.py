@@ -94,6 +94,11 @@ class TrialData:
             triples[i] = triples_to_canonical(frame, keypoints[i])
         return TrialData(canon, triples, success, digest)
 
+    @property
+    def targets(self) -> np.ndarray:
+        """What the networks learn to produce and score: the canonical triples."""
+        return self.triples
+
     def __len__(self) -> int:
         return len(self.success)
 
@@ -132,22 +137,41 @@ def roc_auc(labels: np.ndarray, scores: np.ndarray) -> float:
 
 
 class Trainer:
-    """Trains one :class:`KeypointGenerator`; ``run`` can stop and resume at any checkpoint."""
+    """Trains one CVAE + evaluator pair; ``run`` can stop and resume at any checkpoint.
 
-    def __init__(self, config: TrainConfig, data: TrialData, out: Path, meta: dict[str, Any] | None = None) -> None:
+    This class trains the :class:`KeypointGenerator` on :class:`TrialData`. Another pair (the
+    End-to-End baseline's :class:`keto.models.action_net.ActionTrainer`) reuses the recipe by
+    naming its model class, the slots of its target vector that :meth:`_perturb` moves, and
+    how a small turn of the canonical frame acts on its targets (:meth:`_turn`).
+    """
+
+    #: the model pair trained (a :class:`keto.models.checkpoint.ModelPair`)
+    MODEL: type = KeypointGenerator
+    #: hold out ``val_fraction`` of the trials for validation
+    VALIDATES = True
+    #: target slots a perturbed success moves by 3-8 cm: grasp point xy, function point xy
+    SHIFT_SLOTS: tuple[tuple[int, int], ...] = ((0, 2), (3, 5))
+    #: the target slots of a planar direction a perturbed success turns: the effect direction
+    TURN_SLOT: tuple[int, int] = (6, 8)
+
+    def __init__(self, config: TrainConfig, data: TrialData, out: Path | None = None,
+                 meta: dict[str, Any] | None = None) -> None:
         if data.success.sum() < 1:
             raise KetoError("need at least one successful trial to train (the CVAE learns from successes)")
-        self.config, self.data, self.out = config, data, Path(out)
+        self.config, self.data, self.out = config, data, None if out is None else Path(out)
         torch.manual_seed(config.seed)
-        self.model = KeypointGenerator(config.task, config.network,
-                                       {"training": config.to_dict(), "data_hash": data.digest, **(meta or {})})
+        self.model = self.MODEL(config.task, config.network,
+                                {"training": config.to_dict(), "data_hash": data.digest, **(meta or {})})
         self.opt_cvae = torch.optim.Adam(self.model.cvae.parameters(), lr=config.lr)
         self.opt_eval = torch.optim.Adam(self.model.evaluator.parameters(), lr=config.lr)
         self.rng = np.random.default_rng(config.seed)
         self.torch_gen = torch.Generator().manual_seed(config.seed)
-        order = self.rng.permutation(len(data))
-        n_val = max(1, int(round(config.val_fraction * len(data)))) if len(data) >= 10 else 0
-        self.val, self.train = order[:n_val], order[n_val:]
+        if self.VALIDATES:
+            order = self.rng.permutation(len(data))
+            n_val = max(1, int(round(config.val_fraction * len(data)))) if len(data) >= 10 else 0
+            self.val, self.train = order[:n_val], order[n_val:]
+        else:
+            self.val, self.train = np.arange(0), np.arange(len(data))
         # validation sees a fixed random subset of each cloud (camera order is not a sample)
         self.val_points = np.random.default_rng(config.seed + 1).permutation(data.points.shape[1])[
             : config.network.points]
@@ -161,30 +185,37 @@ class Trainer:
         self.iteration = 0
 
     # -- batches ---------------------------------------------------------------------------------------
+    def _turn(self, points: torch.Tensor, targets: torch.Tensor, angle: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Turn each example's canonical frame by ``angle``: the cloud and the targets together."""
+        return _rotate(points, targets, angle)
+
     def _batch(self, index: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
         n = self.config.network.points
         pts = torch.as_tensor(self.data.points[index])
         pick = torch.randint(0, pts.shape[1], (len(index), n), generator=self.torch_gen)
         pts = torch.gather(pts, 1, pick.unsqueeze(-1).expand(-1, -1, 3))
-        tri = torch.as_tensor(self.data.triples[index])
+        targets = torch.as_tensor(self.data.targets[index])
         angle = (torch.rand(len(index), generator=self.torch_gen) * 2 - 1) * np.deg2rad(self.config.augment_degrees)
-        return _rotate(pts, tri, angle)
+        return self._turn(pts, targets, angle)
 
-    def _perturb(self, triples: torch.Tensor) -> torch.Tensor:
-        """Successes moved far enough to be failures: 3-8 cm on a point, or 45-180 degrees on the effect."""
-        out = triples.clone()
-        kind = torch.randint(0, 3, (len(out),), generator=self.torch_gen)
-        size = (torch.rand(len(out), generator=self.torch_gen) * 0.5 + 0.3)  # 3-8 cm in network units
-        angle = torch.rand(len(out), generator=self.torch_gen) * 2 * np.pi
+    def _perturb(self, targets: torch.Tensor) -> torch.Tensor:
+        """Successes moved far enough to be failures: 3-8 cm on one of the :data:`SHIFT_SLOTS`
+        points, or 45-180 degrees on the :data:`TURN_SLOT` direction."""
+        out = targets.clone()
+        g = self.torch_gen
+        kind = torch.randint(0, 3, (len(out),), generator=g)
+        size = (torch.rand(len(out), generator=g) * 0.5 + 0.3)  # 3-8 cm in network units
+        angle = torch.rand(len(out), generator=g) * 2 * np.pi
         shift = torch.stack([torch.cos(angle), torch.sin(angle)], dim=-1) * size[:, None]
-        out[kind == 0, 0:2] += shift[kind == 0]
-        out[kind == 1, 3:5] += shift[kind == 1]
-        turn = (torch.rand(len(out), generator=self.torch_gen) * 0.75 + 0.25) * np.pi
-        turn = turn * torch.where(torch.rand(len(out), generator=self.torch_gen) < 0.5, -1.0, 1.0)
-        e = out[:, 6:8]
+        for k, (a, b) in enumerate(self.SHIFT_SLOTS):
+            out[kind == k, a:b] += shift[kind == k]
+        turn = (torch.rand(len(out), generator=g) * 0.75 + 0.25) * np.pi
+        turn = turn * torch.where(torch.rand(len(out), generator=g) < 0.5, -1.0, 1.0)
+        a, b = self.TURN_SLOT
+        e = out[:, a:b]
         c, s = torch.cos(turn), torch.sin(turn)
         rotated = torch.stack([c * e[:, 0] - s * e[:, 1], s * e[:, 0] + c * e[:, 1]], dim=-1)
-        out[:, 6:8] = torch.where((kind == 2)[:, None], rotated, e)
+        out[:, a:b] = torch.where((kind == 2)[:, None], rotated, e)
         return out
 
     def step(self) -> dict[str, float]:
@@ -234,7 +265,7 @@ class Trainer:
         for start in range(0, len(self.val), 64):
             index = self.val[start:start + 64]
             pts = torch.as_tensor(self.data.points[index][:, self.val_points])
-            tri = torch.as_tensor(self.data.triples[index])
+            tri = torch.as_tensor(self.data.targets[index])
             self.model.evaluator.eval()
             scores.append(torch.sigmoid(self.model.evaluator(pts, tri.unsqueeze(1))[:, 0]).numpy())
             labels.append(self.data.success[index])
@@ -253,7 +284,7 @@ class Trainer:
 
     def warm_start(self, checkpoint: Path) -> None:
         """Start from another checkpoint's weights (the previous self-supervised round)."""
-        previous = KeypointGenerator.load(checkpoint, self.config.task)
+        previous = self.MODEL.load(checkpoint, self.config.task)
         if previous.config != self.config.network:
             raise KetoError(f"cannot warm-start from {checkpoint}: its network config differs")
         self.model.cvae.load_state_dict(previous.cvae.state_dict())
@@ -292,7 +323,7 @@ class Trainer:
                             f"(hash {state.get('data_hash')}, now {self.data.digest})")
         if state.get("config", {}).get("network") != self.config.network.to_dict():
             raise KetoError(f"cannot resume {self.out}: the network config differs")
-        loaded = KeypointGenerator.load(self.out, self.config.task)
+        loaded = self.MODEL.load(self.out, self.config.task)
         self.model.cvae.load_state_dict(loaded.cvae.state_dict())
         self.model.evaluator.load_state_dict(loaded.evaluator.state_dict())
         tensors = load_file(str(self.out / "train_state.safetensors"))
@@ -312,6 +343,8 @@ class Trainer:
     def run(self, progress: bool = True, resume: bool = False) -> dict[str, float]:
         from tqdm import tqdm
 
+        if self.out is None:
+            raise KetoError("training needs an output folder for its checkpoints")
         torch.set_num_threads(self.config.threads)
         self.out.mkdir(parents=True, exist_ok=True)
         if resume:

@@ -33,7 +33,7 @@ from __future__ import annotations
 import hashlib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 import torch
@@ -43,9 +43,7 @@ from keto.errors import KetoError
 from keto.models.checkpoint import CANDIDATES, ModelPair
 from keto.models.frame import SCALE, CanonicalFrame
 from keto.models.networks import ConditionalVAE, KeypointEvaluator, NetConfig, PointNet, mlp
-
-if TYPE_CHECKING:
-    from keto.training import TrainConfig
+from keto.training import Trainer
 
 ACTION = 9
 
@@ -224,6 +222,11 @@ class ActionData:
             relative[i] = action_to_relative(frame, action[i], target[i], receiver[i])
         return ActionData(canon, relative, success, digest)
 
+    @property
+    def targets(self) -> np.ndarray:
+        """What the networks learn to produce and score: the relative actions."""
+        return self.actions
+
     def __len__(self) -> int:
         return len(self.success)
 
@@ -232,8 +235,8 @@ def _rotate_pair(xy: torch.Tensor, c: torch.Tensor, s: torch.Tensor) -> torch.Te
     return torch.stack([c * xy[..., 0] - s * xy[..., 1], s * xy[..., 0] + c * xy[..., 1]], dim=-1)
 
 
-class ActionTrainer:
-    """Trains one :class:`ActionGenerator` with the keypoint trainer's recipe (:mod:`keto.training`).
+class ActionTrainer(Trainer):
+    """Trains one :class:`ActionGenerator` with the keypoint trainer's recipe (:class:`keto.training.Trainer`).
 
     The CVAE learns from successes; the evaluator from balanced batches (half successes, half
     failures, ``perturb_fraction`` of the failures replaced by perturbed successes: grasp or final
@@ -241,94 +244,22 @@ class ActionTrainer:
     random turn of its canonical frame (cloud, grasp position and grasp yaw turn together; the
     final pose lives in the force frame and is untouched) and a random subset of its points.
     Everything random comes from the config's seed, so a run is reproducible.
+
+    It trains on every trial (no validation split): the measured End-to-End models were
+    trained that way, and holding out a tenth would change them.
     """
 
-    def __init__(self, config: TrainConfig, data: ActionData, out: Path | None = None,
-                 meta: dict[str, Any] | None = None) -> None:
-        if data.success.sum() < 1:
-            raise KetoError("need at least one successful trial to train (the CVAE learns from successes)")
-        self.config, self.data, self.out = config, data, None if out is None else Path(out)
-        torch.manual_seed(config.seed)
-        self.model = ActionGenerator(config.task, config.network,
-                                     {"training": config.to_dict(), "data_hash": data.digest, **(meta or {})})
-        self.opt_cvae = torch.optim.Adam(self.model.cvae.parameters(), lr=config.lr)
-        self.opt_eval = torch.optim.Adam(self.model.evaluator.parameters(), lr=config.lr)
-        self.rng = np.random.default_rng(config.seed)
-        self.torch_gen = torch.Generator().manual_seed(config.seed)
-        self.pos = np.flatnonzero(data.success)
-        self.neg = np.flatnonzero(~data.success)
-        self.iteration = 0
+    MODEL = ActionGenerator
+    VALIDATES = False
+    SHIFT_SLOTS = ((0, 2), (5, 7))  # grasp position, final position
+    TURN_SLOT = (7, 9)  # final yaw (cos, sin)
 
-    def _batch(self, index: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
-        n = self.config.network.points
-        pts = torch.as_tensor(self.data.points[index])
-        pick = torch.randint(0, pts.shape[1], (len(index), n), generator=self.torch_gen)
-        pts = torch.gather(pts, 1, pick.unsqueeze(-1).expand(-1, -1, 3))
-        act = torch.as_tensor(self.data.actions[index])
-        angle = (torch.rand(len(index), generator=self.torch_gen) * 2 - 1) * np.deg2rad(self.config.augment_degrees)
+    def _turn(self, points: torch.Tensor, actions: torch.Tensor, angle: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         c, s = torch.cos(angle), torch.sin(angle)
-        pts = torch.cat([_rotate_pair(pts[..., :2], c[:, None], s[:, None]), pts[..., 2:]], dim=-1)
-        act = torch.cat([_rotate_pair(act[:, 0:2], c, s), act[:, 2:3], _rotate_pair(act[:, 3:5], c, s),
-                         act[:, 5:]], dim=-1)
-        return pts, act
-
-    def _perturb(self, actions: torch.Tensor) -> torch.Tensor:
-        out = actions.clone()
-        g = self.torch_gen
-        kind = torch.randint(0, 3, (len(out),), generator=g)
-        size = torch.rand(len(out), generator=g) * 0.5 + 0.3  # 3-8 cm in network units
-        angle = torch.rand(len(out), generator=g) * 2 * np.pi
-        shift = torch.stack([torch.cos(angle), torch.sin(angle)], dim=-1) * size[:, None]
-        out[kind == 0, 0:2] += shift[kind == 0]
-        out[kind == 1, 5:7] += shift[kind == 1]
-        turn = (torch.rand(len(out), generator=g) * 0.75 + 0.25) * np.pi
-        turn = turn * torch.where(torch.rand(len(out), generator=g) < 0.5, -1.0, 1.0)
-        rotated = _rotate_pair(out[:, 7:9], torch.cos(turn), torch.sin(turn))
-        out[:, 7:9] = torch.where((kind == 2)[:, None], rotated, out[:, 7:9])
-        return out
-
-    def step(self) -> dict[str, float]:
-        cfg = self.config
-        half = cfg.batch // 2
-        pts, act = self._batch(self.rng.choice(self.pos, size=cfg.batch, replace=len(self.pos) < cfg.batch))
-        self.model.cvae.train()
-        loss, parts = self.model.cvae.loss(pts, act, cfg.kl_weight, self.torch_gen)
-        self.opt_cvae.zero_grad()
-        loss.backward()
-        self.opt_cvae.step()
-
-        p_pts, p_act = self._batch(self.rng.choice(self.pos, size=half, replace=len(self.pos) < half))
-        if len(self.neg):
-            n_pts, n_act = self._batch(self.rng.choice(self.neg, size=half, replace=len(self.neg) < half))
-            k = int(round(cfg.perturb_fraction * half))
-        else:  # no failures yet: perturbed successes are the only negatives
-            n_pts, n_act, k = p_pts[:0], p_act[:0], half
-        if k:
-            s_pts, s_act = self._batch(self.rng.choice(self.pos, size=k))
-            n_pts = torch.cat([n_pts[k:], s_pts])
-            n_act = torch.cat([n_act[k:], self._perturb(s_act)])
-        labels = torch.cat([torch.ones(half), torch.zeros(len(n_pts))])
-        self.model.evaluator.train()
-        logits = self.model.evaluator(torch.cat([p_pts, n_pts]), torch.cat([p_act, n_act]).unsqueeze(1))[:, 0]
-        eval_loss = nn.functional.binary_cross_entropy_with_logits(logits, labels)
-        self.opt_eval.zero_grad()
-        eval_loss.backward()
-        self.opt_eval.step()
-        self.iteration += 1
-        accuracy = float(((logits > 0).float() == labels).float().mean())
-        return {"cvae_loss": float(loss.detach()), "reconstruction": parts["reconstruction"], "kl": parts["kl"],
-                "evaluator_loss": float(eval_loss.detach()), "evaluator_train_accuracy": accuracy}
-
-    def run(self) -> dict[str, float]:
-        """All iterations, then the checkpoint is saved to ``out`` (when given)."""
-        torch.set_num_threads(self.config.threads)
-        last: dict[str, float] = {}
-        while self.iteration < self.config.iterations:
-            last = self.step()
-        if self.out is not None:
-            self.model.meta["iterations_done"] = self.iteration
-            self.model.save(self.out)
-        return last
+        points = torch.cat([_rotate_pair(points[..., :2], c[:, None], s[:, None]), points[..., 2:]], dim=-1)
+        actions = torch.cat([_rotate_pair(actions[:, 0:2], c, s), actions[:, 2:3], _rotate_pair(actions[:, 3:5], c, s),
+                             actions[:, 5:]], dim=-1)
+        return points, actions
 
 
 def load_action_trials(folders: list[Path]) -> ActionData:
