@@ -205,7 +205,32 @@ def build_parser() -> argparse.ArgumentParser:
     dexp.add_argument("dir", type=Path)
     dexp.add_argument("--format", required=True, help="npz or lerobot")
     dexp.add_argument("--out", required=True, type=Path, help="a .npz file (npz) or a new folder (lerobot)")
+    pr = sub.add_parser("predict", help="keypoints on your own data: a depth image or a point cloud of a tool on a table")
+    pr.add_argument("input", help="point cloud (.ply, .pcd, .npy N x 3) or depth image (.npy H x W, or a 16-bit .png "
+                                  "in millimetres)")
+    pr.add_argument("--task", required=True, help="hammer, push or reach (a task with a trained model)")
+    pr.add_argument("--checkpoint", default=None, help="model folder (default: the shipped model for --task)")
+    pr.add_argument("--out", required=True, type=Path, help="folder for keypoints.json, overlay.png and tool.ply")
+    pr.add_argument("--intrinsics", default=None, help="depth images: fx,fy,cx,cy in pixels (default: Kinect v2 "
+                                                       "at 512 x 424: 372.66,368.62,241.20,214.19)")
+    pr.add_argument("--depth-scale", type=float, default=None,
+                    help="depth images: metres per stored unit (default: 1.0 for .npy, 0.001 for .png in mm)")
+    pr.add_argument("--rgb", default=None, help="depth images: the registered colour image (.npy H x W x 3 uint8, "
+                                                ".png, .jpg); drawn on, and it recovers parts the depth missed")
+    pr.add_argument("--depth-only", action="store_true", help="segment from the depth alone (the RGB is only drawn)")
+    pr.add_argument("--tool-only", action="store_true",
+                    help="point clouds: INPUT is the tool alone, already in a table frame (z up, table at z = 0)")
+    pr.add_argument("--min-height", type=float, default=0.005, help="tool points stand this high above the table (m)")
+    pr.add_argument("--seed", type=_non_negative("--seed"), default=0)
+    pr.add_argument("--candidates", type=_positive("--candidates"), default=None,
+                    help="keypoint proposals the evaluator ranks (default: 256)")
     return parser
+
+
+def _cmd_predict(args: argparse.Namespace) -> int:
+    from keto.predict import run_cli
+
+    return run_cli(args)
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
@@ -491,7 +516,7 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         return {"evaluate": _cmd_evaluate, "tools": _cmd_tools, "bench": _cmd_bench, "render": _cmd_render,
                 "collect": _cmd_collect, "dataset": _cmd_dataset, "train": _cmd_train,
-                "selfsup": _cmd_selfsup, "benchmark": _cmd_benchmark}[args.command](args)
+                "selfsup": _cmd_selfsup, "benchmark": _cmd_benchmark, "predict": _cmd_predict}[args.command](args)
     except KetoError as err:
         print(f"keto: error: {err}", file=sys.stderr)
         return 2
