@@ -74,7 +74,7 @@ def test_mcnemar_counts_only_discordant_episodes():
 def test_comparisons_pair_keto_with_each_baseline_of_the_same_row():
     def cell(method, test, outcomes):
         s = cell_stats([_record(i, bool(x)) | {"seed": i} for i, x in enumerate(outcomes)])
-        return {"kind": "main", "task": "push", "method": method, "test": test, "records":
+        return {"kind": "main", "task": "push", "method": method, "train": "all", "test": test, "records":
                 [{"seed": i, "success": bool(x)} for i, x in enumerate(outcomes)], **s}
 
     cells = [cell("keto", "hammer", [1] * 19 + [0]), cell("heuristic", "hammer", [1] * 8 + [0] * 12),
@@ -88,6 +88,21 @@ def test_comparisons_pair_keto_with_each_baseline_of_the_same_row():
     assert got["hammer", "heuristic"]["difference"] == pytest.approx(0.55)
     assert got["other", "heuristic"]["verdict"] == "tie"
     assert (got["other", "heuristic"]["keto_only"], got["other", "heuristic"]["baseline_only"]) == (2, 1)
+
+
+def test_confusion_comparisons_pair_methods_trained_on_the_same_family():
+    def cell(method, train, outcomes):
+        records = [{"seed": i, "success": bool(x)} for i, x in enumerate(outcomes)]
+        return {"kind": "confusion", "task": "reach", "method": method, "train": train, "test": "other",
+                "records": records, **cell_stats([_record(i, bool(x)) for i, x in enumerate(outcomes)])}
+
+    cells = [cell("keto", "hammer", [1] * 10), cell("template", "hammer", [0] * 10),
+             cell("keto", "other", [1] * 5 + [0] * 5), cell("template", "other", [1] * 5 + [0] * 5)]
+    got = {c["train"]: c for c in comparisons(cells, "confusion")}
+    assert set(got) == {"hammer", "other"}
+    assert got["hammer"]["verdict"] == "better" and got["hammer"]["p_value"] == pytest.approx(2 / 2 ** 10)
+    assert got["other"]["verdict"] == "tie" and got["other"]["p_value"] == 1.0
+    assert comparisons(cells) == []  # no main-table cells
 
 
 def test_plan_covers_every_task_family_method_and_the_confusion_cells(tmp_path):

@@ -247,24 +247,29 @@ def mcnemar(a: list[dict[str, Any]], b: list[dict[str, Any]]) -> dict[str, Any]:
 ALPHA = 0.05
 
 
-def comparisons(cells: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """KETO against every other method, cell by cell of the main table (paired, see :func:`mcnemar`)."""
-    main = {(c["task"], c["test"], c["method"]): c for c in cells if c["kind"] == "main"}
+def comparisons(cells: list[dict[str, Any]], kind: str = "main") -> list[dict[str, Any]]:
+    """KETO against every other method of the same row (paired, see :func:`mcnemar`).
+
+    A row of the main table is a task and a test family; a row of the cross-category cells
+    also fixes the training family, so KETO and Template trained on the same tools meet.
+    """
+    def row(c: dict[str, Any]) -> tuple:
+        return (c["task"], c["test"]) if kind == "main" else (c["task"], c["train"], c["test"])
+
+    chosen = [c for c in cells if c["kind"] == kind]
     out = []
-    for (task, test, method), keto in sorted(main.items()):
-        if method != "keto":
-            continue
-        for (t2, f2, other), c in sorted(main.items()):
-            if (t2, f2) != (task, test) or other in ("keto", "oracle"):
+    for keto in sorted((c for c in chosen if c["method"] == "keto"), key=row):
+        for c in sorted((c for c in chosen if row(c) == row(keto)), key=lambda c: c["method"]):
+            if c["method"] in ("keto", "oracle"):
                 continue
             paired = mcnemar(keto["records"], c["records"])
             verdict = "tie"
             if paired["p_value"] < ALPHA:
                 verdict = "better" if paired["only_first"] > paired["only_second"] else "worse"
-            out.append({"task": task, "test": test, "baseline": other, "keto": keto["rate"], "baseline_rate": c["rate"],
-                        "difference": keto["rate"] - c["rate"], "keto_only": paired["only_first"],
-                        "baseline_only": paired["only_second"], "p_value": paired["p_value"], "verdict": verdict,
-                        "intervals": compare(keto, c)})
+            out.append({"task": keto["task"], "train": keto["train"], "test": keto["test"], "baseline": c["method"],
+                        "keto": keto["rate"], "baseline_rate": c["rate"], "difference": keto["rate"] - c["rate"],
+                        "keto_only": paired["only_first"], "baseline_only": paired["only_second"],
+                        "p_value": paired["p_value"], "verdict": verdict, "intervals": compare(keto, c)})
     return out
 
 
@@ -309,6 +314,7 @@ class Benchmark:
             "versions": versions(), "started": started,
             "finished": datetime.now(timezone.utc).isoformat(timespec="seconds"),
             "timings": self.timings, "cells": results, "comparisons": comparisons(results),
+            "confusion_comparisons": comparisons(results, "confusion"),
             "pooled": {m: pooled(c for c in results if c["kind"] == "main" and c["method"] == m)
                        for m in self.cfg.methods},
             "training": {f"{t}-{s}": _training_summary(self.cfg.selfsup(t, s).out) for t, s in models},
@@ -714,6 +720,14 @@ def build_report(doc_data: dict[str, Any]) -> _Doc:
                                  for t in ctests])
         d.table(["task", "method", "trained on"] + [f"test/{t}" for t in ctests], rows)
         d.image("confusion.png", "train family x test family success for KETO and Template")
+        pairs = doc_data.get("confusion_comparisons", [])
+        if pairs:
+            d.para("KETO against Template with the same training tools, on the same episodes (exact McNemar test):")
+            d.table(["task", "trained on", "tested on", "KETO", "Template", "difference", "only KETO / only Template",
+                     "p (McNemar)", "verdict"],
+                    [[c["task"], f"train/{c['train']}", f"test/{c['test']}", _pct(c["keto"]), _pct(c["baseline_rate"]),
+                      f"{100 * c['difference']:+.1f} points", f"{c['keto_only']} / {c['baseline_only']}",
+                      f"{c['p_value']:.2g}", c["verdict"]] for c in pairs])
 
     d.heading("Grasps and the authors' accounting")
     d.para("Grasp rate: the tool was lifted; success given a held grasp: successes over grasped episodes. "
