@@ -224,11 +224,30 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--seed", type=_non_negative("--seed"), default=0)
     pr.add_argument("--candidates", type=_positive("--candidates"), default=None,
                     help="keypoint proposals the evaluator ranks (default: 256)")
+    tg = sub.add_parser("toolgen", help="create tools: compose random parts around desired keypoints by gradient "
+                                        "ascent on the evaluator, then test them and random compositions with KETO")
+    tg.add_argument("--task", required=True, help="hammer, push or reach (a task with a trained model)")
+    tg.add_argument("--checkpoint", default=None, help="model folder (default: the shipped model for --task)")
+    tg.add_argument("--count", type=_positive("--count"), default=50, help="generated tools (and as many controls)")
+    tg.add_argument("--parts", type=_whole("--parts", 2), default=2, help="parts per tool")
+    tg.add_argument("--seed", type=_non_negative("--seed"), default=0)
+    tg.add_argument("--episodes-per-tool", type=_positive("--episodes-per-tool"), default=1)
+    tg.add_argument("--workers", type=_positive("--workers"), default=1)
+    tg.add_argument("--keypoints", default=None, help='desired keypoints, JSON or a .json file: {"grasp": [x, y, z], '
+                                                      '"function": [x, y, z], "effect": [dx, dy]} (m, tool frame)')
+    tg.add_argument("--out", required=True, type=Path, help="run folder (rerun the same command to resume)")
+    tg.add_argument("--quiet", action="store_true", help="no progress bars")
     return parser
 
 
 def _cmd_predict(args: argparse.Namespace) -> int:
     from keto.predict import run_cli
+
+    return run_cli(args)
+
+
+def _cmd_toolgen(args: argparse.Namespace) -> int:
+    from keto.toolgen import run_cli
 
     return run_cli(args)
 
@@ -516,7 +535,8 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         return {"evaluate": _cmd_evaluate, "tools": _cmd_tools, "bench": _cmd_bench, "render": _cmd_render,
                 "collect": _cmd_collect, "dataset": _cmd_dataset, "train": _cmd_train,
-                "selfsup": _cmd_selfsup, "benchmark": _cmd_benchmark, "predict": _cmd_predict}[args.command](args)
+                "selfsup": _cmd_selfsup, "benchmark": _cmd_benchmark, "predict": _cmd_predict,
+                "toolgen": _cmd_toolgen}[args.command](args)
     except KetoError as err:
         print(f"keto: error: {err}", file=sys.stderr)
         return 2
