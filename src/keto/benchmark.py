@@ -749,7 +749,9 @@ def build_report(doc_data: dict[str, Any]) -> _Doc:
     d.para(f"Every learned method of a task learns from the same `keto selfsup` run: {cfg['rounds']} rounds of "
            f"{cfg['episodes_per_round']} trials (round 0 with the heuristic), {cfg['iterations']} iterations in "
            f"round 1 and half as many more in each later round; Template uses that run's successful trials, "
-           f"End-to-End trains for as many iterations as KETO's last round on all its trials.")
+           f"End-to-End trains for as many iterations as KETO's last round on all its trials. The single-family "
+           f"runs of the cross-category experiment (TASK-hammer, TASK-other) have "
+           f"{cfg.get('confusion_rounds') or cfg['rounds']} rounds, all trials on that family.")
     trows = []
     for name, t in doc_data["training"].items():
         last = (t["curve"] or [{}])[-1]
