@@ -150,6 +150,30 @@ def test_replay_of_an_evaluated_episode_matches_its_record(evaluated, tmp_path, 
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ep0.png", "ep1.gif", "ep1.png"]
 
 
+def test_replay_records_an_mp4_clip(evaluated, tmp_path, capsys, monkeypatch):
+    pytest.importorskip("imageio_ffmpeg", reason="MP4 clips need the [video] extra")
+    monkeypatch.setattr("keto.render.CLIP_EVERY", 32)
+    video = tmp_path / "ep1.mp4"
+    assert main(["render", "--from", str(evaluated), "--episode", "1", "--out", str(tmp_path / "ep1.png"),
+                 "--video", str(video)]) == 0, capsys.readouterr().err
+    frames = iio.imread(video, plugin="pyav") if _has_pyav() else np.stack(list(_ffmpeg_frames(video)))
+    assert frames.shape[1:3] == (240, 320) and len(frames) > 10
+    assert np.abs(frames[-1].astype(int) - frames[0].astype(int)).max(axis=-1).mean() > 1  # the robot moved
+
+
+def _has_pyav() -> bool:
+    import importlib.util
+
+    return importlib.util.find_spec("av") is not None
+
+
+def _ffmpeg_frames(path: Path):
+    import imageio.v2 as iio2
+
+    with iio2.get_reader(str(path), format="FFMPEG") as reader:
+        yield from reader
+
+
 def test_replay_that_differs_from_its_record_says_so(evaluated, tmp_path, capsys):
     result = json.loads(evaluated.read_text())
     record = result["records"][1]
