@@ -42,7 +42,7 @@ from torch import nn
 from keto.errors import KetoError
 from keto.models.checkpoint import CANDIDATES, ModelPair
 from keto.models.frame import SCALE, CanonicalFrame
-from keto.models.networks import ConditionalVAE, KeypointEvaluator, NetConfig, PointNet, mlp
+from keto.models.networks import ConditionalVAE, KeypointEvaluator
 from keto.training import Trainer
 
 ACTION = 9
@@ -107,26 +107,12 @@ class ActionCVAE(ConditionalVAE):
         return normalise_angles(out)
 
 
-class ActionEvaluator(nn.Module):
-    def __init__(self, config: NetConfig) -> None:
-        super().__init__()
-        self.config = config
-        f, h = config.widths[-1], config.hidden
-        self.backbone = PointNet(config.widths)
-        self.local = mlp([f + 3, f], last_activation=True)
-        self.head = mlp([2 * f + ACTION, h, h // 2, 1])
+class ActionEvaluator(KeypointEvaluator):
+    """The keypoint evaluator's network on actions: global feature, local features pooled around
+    the grasp position, and the action vector."""
 
-    # the same local pooling as the keypoint evaluator (it reads self.config and self.local only)
-    _pool_near = KeypointEvaluator._pool_near
-
-    def forward(self, points: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        """Logits (B, C) for C candidate actions per cloud: points (B, N, 3), actions (B, C, 9)."""
-        per_point, feature = self.backbone(points)
-        linear = self.local[0]
-        projected = per_point @ linear.weight[:, :-3].T + points @ linear.weight[:, -3:].T
-        near_grasp = self._pool_near(points, projected, actions[..., 0:3])
-        glob = feature.unsqueeze(1).expand(-1, actions.shape[1], -1)
-        return self.head(torch.cat([glob, near_grasp, actions], dim=-1)).squeeze(-1)
+    TARGET = ACTION
+    CENTRES = ((0, 3),)
 
 
 # ------------------------------------------------------------------------------------- generator

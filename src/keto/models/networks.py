@@ -138,13 +138,21 @@ class KeypointCVAE(ConditionalVAE):
 
 
 class KeypointEvaluator(nn.Module):
+    """Logit of success of (cloud, candidate): the global cloud feature, the cloud's local
+    features pooled around the candidate's points, and the candidate vector itself."""
+
+    #: length of a candidate vector (a canonical triple)
+    TARGET = TRIPLE
+    #: where the candidate's points sit in its vector: the grasp point and the function point
+    CENTRES: tuple[tuple[int, int], ...] = ((0, 3), (3, 6))
+
     def __init__(self, config: NetConfig) -> None:
         super().__init__()
         self.config = config
         f, h = config.widths[-1], config.hidden
         self.backbone = PointNet(config.widths)
         self.local = mlp([f + 3, f], last_activation=True)
-        self.head = mlp([3 * f + TRIPLE, h, h // 2, 1])
+        self.head = mlp([(1 + len(self.CENTRES)) * f + self.TARGET, h, h // 2, 1])
 
     def _pool_near(self, points: torch.Tensor, projected: torch.Tensor, centre: torch.Tensor) -> torch.Tensor:
         """Max-pooled local features of the points nearest ``centre`` (B, C, 3) -> (B, C, F).
@@ -166,16 +174,15 @@ class KeypointEvaluator(nn.Module):
         linear = self.local[0]
         return torch.relu(pooled - centre @ linear.weight[:, -3:].T + linear.bias)
 
-    def forward(self, points: torch.Tensor, triples: torch.Tensor) -> torch.Tensor:
-        """Logits (B, C) for C candidate triples per cloud: points (B, N, 3), triples (B, C, 8)."""
+    def forward(self, points: torch.Tensor, candidates: torch.Tensor) -> torch.Tensor:
+        """Logits (B, C) for C candidates per cloud: points (B, N, 3), candidates (B, C, TARGET)."""
         per_point, feature = self.backbone(points)
         linear = self.local[0]
         # (B, N, F): the per-point part of the local layer, W_f f_i + W_r p_i
         projected = per_point @ linear.weight[:, :-3].T + points @ linear.weight[:, -3:].T
-        near_grasp = self._pool_near(points, projected, triples[..., 0:3])
-        near_function = self._pool_near(points, projected, triples[..., 3:6])
-        glob = feature.unsqueeze(1).expand(-1, triples.shape[1], -1)
-        return self.head(torch.cat([glob, near_grasp, near_function, triples], dim=-1)).squeeze(-1)
+        near = [self._pool_near(points, projected, candidates[..., a:b]) for a, b in self.CENTRES]
+        glob = feature.unsqueeze(1).expand(-1, candidates.shape[1], -1)
+        return self.head(torch.cat([glob, *near, candidates], dim=-1)).squeeze(-1)
 
 
 def parameter_count(module: nn.Module) -> int:
