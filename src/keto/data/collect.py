@@ -19,12 +19,13 @@ import signal
 import sys
 import time
 from collections import deque
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
 from keto import __version__
 from keto.errors import KetoError
+from keto.evaluation import EvalConfig
 from keto.data.store import (FORMAT, FORMAT_VERSION, LOCK_NAME, META_NAME, SHARDS_DIR, DirLock, fsync_dir,
                              next_part_seq, part_name, read_meta, record_to_row, repair, scan, shard_name, warn,
                              write_index, write_json_atomic, write_part)
@@ -35,41 +36,27 @@ IDENTITY = ("task", "policy", "policy_version", "tools", "tool_names", "layout")
 
 
 @dataclass(frozen=True)
-class CollectConfig:
-    """What to collect, and where.
+class CollectConfig(EvalConfig):
+    """What to collect, and where: the episodes of a ``keto evaluate`` run (every
+    :class:`~keto.evaluation.EvalConfig` field means the same here), stored in ``out``.
 
     Args:
         out: dataset folder (created if missing; an existing one is resumed).
-        task, policy, tools, layout: as for ``keto evaluate``.
         episodes: number of seeds to hold, ``seed .. seed + episodes - 1``.
-        seed: first seed.
         workers: worker processes (or Ray actors), each writing its own shard.
         backend: ``process`` (this machine) or ``ray``.
         address: Ray cluster address; None starts a local Ray instance.
         part_size: a worker merges its single-episode parts into one part every this many episodes.
-        checkpoint, explore: for the ``keto`` policy, as for ``keto evaluate``.
     """
 
-    out: Path
-    task: str = "hammer"
-    policy: str = "oracle"
-    tools: str = "test/hammer"
-    episodes: int = 100
-    seed: int = 0
-    workers: int = 1
-    layout: str = "fixed"
+    out: Path = field(kw_only=True)
     backend: str = "process"
     address: str | None = None
     part_size: int = 32
-    checkpoint: str | None = None
-    explore: float = 0.0
 
-    def eval_config(self, origin: int):
-        from keto.evaluation import EvalConfig
-
-        return EvalConfig(task=self.task, policy=self.policy, tools=self.tools, episodes=self.episodes,
-                          seed=origin, workers=self.workers, layout=self.layout, checkpoint=self.checkpoint,
-                          explore=self.explore)
+    def eval_config(self, origin: int) -> EvalConfig:
+        """The evaluation whose episode 0 is seed ``origin``."""
+        return EvalConfig(**{**{f.name: getattr(self, f.name) for f in fields(EvalConfig)}, "seed": origin})
 
 
 # ------------------------------------------------------------------------------------- checks
