@@ -226,7 +226,7 @@ def one_line(excinfo) -> str:
     return message
 
 
-def test_errors_are_one_line(trials, tmp_path, policy):
+def test_errors_are_one_line(trials, tmp_path, policy, library):
     points, kps, _ = trials
     n = len(points)
     with pytest.raises(KetoError) as e:
@@ -257,6 +257,15 @@ def test_errors_are_one_line(trials, tmp_path, policy):
     with pytest.raises(KetoError) as e:
         TemplateLibrary.load(junk)
     one_line(e)
+    # a library of another kind or another format version is refused by name
+    good = dict(np.load(library.save(tmp_path / "good.npz")))
+    for change, message in (({"format": "keto-dataset"}, "not a keto template library"),
+                            ({"format_version": 99}, "format version 99")):
+        meta = {**json.loads(str(good["meta"])), **change}
+        np.savez(tmp_path / "other.npz", **{**good, "meta": np.array(json.dumps(meta))})
+        with pytest.raises(KetoError, match=message) as e:
+            TemplateLibrary.load(tmp_path / "other.npz")
+        one_line(e)
     with pytest.raises(KetoError) as e:
         TemplatePolicy("hammer", tmp_path / "missing.npz")
     one_line(e)

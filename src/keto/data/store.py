@@ -44,6 +44,7 @@ import numpy as np
 
 from keto import __version__
 from keto.errors import KetoError
+from keto.formats import check_format
 
 FORMAT = "keto-dataset"
 FORMAT_VERSION = 1
@@ -457,12 +458,7 @@ def read_meta(root: Path) -> dict[str, Any]:
         meta = json.loads(path.read_text())
     except (OSError, ValueError) as err:
         raise KetoError(f"{path} is unreadable: {err}") from None
-    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-        raise KetoError(f"{path} is not a keto dataset description (it holds a different kind of data)")
-    if meta.get("format_version") != FORMAT_VERSION:
-        raise KetoError(f"{path} has format version {meta.get('format_version')}; "
-                        f"this keto reads version {FORMAT_VERSION}")
-    return meta
+    return check_format(meta, FORMAT, FORMAT_VERSION, str(path), "keto dataset description")
 
 
 class DirLock:

@@ -18,6 +18,7 @@ import torch
 
 from keto import __version__
 from keto.errors import KetoError
+from keto.formats import check_format
 from keto.models.frame import SCALE, CanonicalFrame
 from keto.models.networks import NetConfig
 
@@ -88,11 +89,7 @@ class ModelPair:
         except (json.JSONDecodeError, UnicodeDecodeError) as err:
             raise KetoError(f"checkpoint {config_path}: not valid JSON "
                             f"({err.msg if hasattr(err, 'msg') else str(err).splitlines()[0]})") from None
-        if not isinstance(config, dict) or config.get("format") != cls.FORMAT:
-            raise KetoError(f"checkpoint {config_path}: not a {cls.KIND}")
-        if config.get("format_version") != cls.FORMAT_VERSION:
-            raise KetoError(f"checkpoint {config_path}: format version {config.get('format_version')} "
-                            f"is not {cls.FORMAT_VERSION}")
+        check_format(config, cls.FORMAT, cls.FORMAT_VERSION, f"checkpoint {config_path}", cls.KIND)
         if config.get("frame_scale") != SCALE:
             raise KetoError(f"checkpoint {config_path}: frame scale {config.get('frame_scale')} is not {SCALE}")
         if not isinstance(config.get("task"), str):

@@ -57,6 +57,7 @@ from scipy.optimize import minimize_scalar
 from scipy.spatial import cKDTree
 
 from keto.errors import KetoError
+from keto.formats import check_format
 from keto.keypoints import Keypoints
 from keto.policies.base import KeypointPolicy
 from keto.policies.heuristic import validate_cloud
@@ -316,12 +317,7 @@ class TemplateLibrary:
             meta = json.loads(str(arrays.pop("meta")))
         except ValueError:
             raise KetoError(f"{path} has unreadable template metadata") from None
-        found = meta.get("format") if isinstance(meta, dict) else None
-        if found != FORMAT:
-            raise KetoError(f"{path} is not a template library (format {found!r})")
-        if meta.get("format_version") != FORMAT_VERSION:
-            raise KetoError(f"{path} has template format version {meta.get('format_version')}; "
-                            f"this keto reads version {FORMAT_VERSION}")
+        check_format(meta, FORMAT, FORMAT_VERSION, str(path), "keto template library")
         return TemplateLibrary(meta=meta, **arrays)
 
 
