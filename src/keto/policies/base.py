@@ -61,6 +61,15 @@ class KeypointPolicy(Policy):
         return keypoints_to_action(kp, obs["target"].astype(np.float64), obs["receiver"].astype(np.float64))
 
 
+def explored_rank(count: int, explore: float, rng: np.random.Generator) -> int:
+    """Which of ``count`` candidates (best first) a learned policy acts on: the best, or with
+    probability ``explore`` one drawn from the better half, so collected trials also label
+    candidates the model does not rank first."""
+    if explore > 0 and rng.random() < explore:
+        return int(rng.integers(max(1, count // 2)))
+    return 0
+
+
 def grasp_keypoints(kp: Keypoints, points: np.ndarray, rng: np.random.Generator) -> Keypoints:
     """``kp`` with its grasp replaced by the nearest top-down antipodal grasp candidate.
 

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from keto.models.action_net import CANDIDATES, ActionGenerator
-from keto.policies.base import Policy
+from keto.policies.base import Policy, explored_rank
 from keto.policies.heuristic import validate_cloud
 
 
@@ -34,7 +34,5 @@ class EndToEndPolicy(Policy):
         target = np.asarray(obs["target"], dtype=np.float64)
         receiver = np.asarray(obs["receiver"], dtype=np.float64)
         scored = self.model.propose(points, target, receiver, rng, self.candidates)
-        pick = 0
-        if self.explore > 0 and rng.random() < self.explore:
-            pick = int(rng.integers(max(1, len(scored.scores) // 2)))
+        pick = explored_rank(len(scored.scores), self.explore, rng)
         return np.asarray(scored.actions[pick], dtype=np.float64)

@@ -14,7 +14,7 @@ import numpy as np
 
 from keto.keypoints import Keypoints
 from keto.models.generator import CANDIDATES, KeypointGenerator
-from keto.policies.base import KeypointPolicy
+from keto.policies.base import KeypointPolicy, explored_rank
 from keto.policies.heuristic import validate_cloud
 
 
@@ -32,9 +32,7 @@ class KetoPolicy(KeypointPolicy):
     def keypoints(self, obs, rng, privileged=None) -> Keypoints:
         points = validate_cloud(obs["points"])
         scored = self.model.propose(points, rng, self.candidates)
-        pick = 0
-        if self.explore > 0 and rng.random() < self.explore:
-            pick = int(rng.integers(max(1, len(scored.scores) // 2)))
+        pick = explored_rank(len(scored.scores), self.explore, rng)
         g, f, e = scored.keypoints[pick]
         # until a grasp candidate is selected, hold the part around the grasp along its main axis
         yaw = _local_axis(points, g)
