@@ -326,13 +326,11 @@ class Benchmark:
         write_report(document, self.out)
         return document
 
-    def _timed(self, key: str, fn, worked=lambda value: True):
-        """Run ``fn``; its time counts under ``key`` when ``worked(value)`` says it did something
-        (a reused stage keeps the time it took when it was made)."""
+    def _timed(self, key: str, fn) -> Any:
+        """Run ``fn`` and add its time under ``key``. Only work actually done is timed: a reused
+        stage keeps the time it took when it was made."""
         start = time.perf_counter()
         value = fn()
-        if not worked(value):
-            return value
         self.timings[key] = self.timings.get(key, 0.0) + time.perf_counter() - start
         tmp = self.timings_path.with_name("timings.json.tmp")
         tmp.write_text(json.dumps(self.timings, indent=2, sort_keys=True) + "\n")
@@ -353,15 +351,20 @@ class Benchmark:
             self._timed(f"train/{task}-{train_set}/selfsup", lambda: run_selfsup(ss, progress=self.progress))
         folders = _data_folders(run_dir, rounds, ss.families)
         models = {"keto": str(last)}
-        built = lambda made: made[1]  # noqa: E731
         if "template" in self.cfg.methods or (self.cfg.confusion and train_set != "all"):
-            models["template"] = str(self._timed(f"train/{task}-{train_set}/templates",
-                                                 lambda: _template_library(run_dir, folders), built)[0])
+            library = run_dir / "templates.npz"
+            if not _templates_current(library, folders):
+                self._timed(f"train/{task}-{train_set}/templates", lambda: _build_templates(library, folders))
+            models["template"] = str(library)
         if "end-to-end" in self.cfg.methods and train_set == "all":
-            models["end-to-end"] = str(self._timed(
-                f"train/{task}-{train_set}/end-to-end",
-                lambda: _end_to_end(task, run_dir / "end-to-end", folders, self.cfg.end_to_end_iterations,
-                                   self.progress), built)[0])
+            from keto.models.action_net import load_action_trials
+
+            model, data = run_dir / "end-to-end", load_action_trials(folders)
+            if not _trained_on(model, data.digest, self.cfg.end_to_end_iterations):
+                self._timed(f"train/{task}-{train_set}/end-to-end",
+                            lambda: _train_end_to_end(task, model, data, folders, self.cfg.end_to_end_iterations,
+                                                      self.progress))
+            models["end-to-end"] = str(model)
         return models
 
     # -- evaluation -----------------------------------------------------------------------------
@@ -416,38 +419,42 @@ def _data_folders(run_dir: Path, rounds: int, families: tuple[str, ...]) -> list
     return [run_dir / "data" / f"round-{r}-{f}" for r in range(rounds) for f in families]
 
 
-def _template_library(run_dir: Path, folders: list[Path]) -> tuple[Path, bool]:
-    """The run's successful trials as a template library (rebuilt when the run has grown), and
-    whether it was built now."""
+def _templates_current(path: Path, folders: list[Path]) -> bool:
+    """Whether the library at ``path`` was built from exactly these dataset folders (a run that
+    has grown since needs a new one; an unreadable file is rebuilt)."""
     from keto.policies.template import TemplateLibrary
 
-    path = run_dir / "templates.npz"
-    wanted = sorted(f.name for f in folders)
-    if path.exists():
-        try:
-            if sorted(Path(s).name for s in TemplateLibrary.load(path).meta.get("sources", [])) == wanted:
-                return path, False
-        except KetoError:
-            pass  # unreadable: build it again
+    if not path.exists():
+        return False
+    try:
+        sources = TemplateLibrary.load(path).meta.get("sources", [])
+    except KetoError:
+        return False
+    return sorted(Path(s).name for s in sources) == sorted(f.name for f in folders)
+
+
+def _build_templates(path: Path, folders: list[Path]) -> None:
+    from keto.policies.template import TemplateLibrary
+
     TemplateLibrary.from_datasets(folders).save(path)
-    return path, True
 
 
-def _end_to_end(task: str, out: Path, folders: list[Path], iterations: int, progress: bool) -> tuple[Path, bool]:
-    """The End-to-End model on the run's trials (reused when it was trained on the same trials
-    for long enough), and whether it was trained now."""
-    from keto.models.action_net import ActionTrainer, load_action_trials
+def _trained_on(model: Path, data_hash: str, iterations: int) -> bool:
+    """Whether the model folder holds a model trained on these trials for long enough."""
+    config = model / "config.json"
+    if not config.exists():
+        return False
+    saved = json.loads(config.read_text())
+    return saved.get("data_hash") == data_hash and saved.get("iterations_done", 0) >= iterations
+
+
+def _train_end_to_end(task: str, out: Path, data, folders: list[Path], iterations: int, progress: bool) -> None:
+    """End-to-End on the run's trials, for as many iterations as KETO's last round."""
+    from keto.models.action_net import ActionTrainer
     from keto.training import TrainConfig
 
-    data = load_action_trials(folders)
-    config = out / "config.json"
-    if config.exists():
-        saved = json.loads(config.read_text())
-        if saved.get("data_hash") == data.digest and saved.get("iterations_done", 0) >= iterations:
-            return out, False
     ActionTrainer(TrainConfig(task=task, iterations=iterations), data, out,
                   meta={"data": [str(f) for f in folders], "trials": len(data)}).run(progress=progress)
-    return out, True
 
 
 def _training_summary(run_dir: Path) -> dict[str, Any]:
