@@ -1,6 +1,6 @@
 """Tool-use tasks, one file each: hammer, push, reach, pull."""
 
-from keto.tasks.base import LAYOUTS, Task
+from keto.tasks.base import LAYOUTS, Measurement, Task
 from keto.tasks.hammer import Hammer
 from keto.tasks.pull import Pull
 from keto.tasks.push import Push
@@ -16,4 +16,4 @@ def make_task(name: str, layout: str = "fixed") -> Task:
     return TASKS[name](layout)
 
 
-__all__ = ["LAYOUTS", "TASKS", "Hammer", "Pull", "Push", "Reach", "Task", "make_task"]
+__all__ = ["LAYOUTS", "TASKS", "Measurement", "Hammer", "Pull", "Push", "Reach", "Task", "make_task"]

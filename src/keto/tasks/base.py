@@ -21,6 +21,19 @@ from keto.sim.pybullet import Sim, p
 from keto.sim.robot import Waypoint
 
 LAYOUTS = ("fixed", "random")
+
+
+@dataclass(frozen=True)
+class Measurement:
+    """One number (or fixed-size array of numbers) a task reports about an episode.
+
+    Records keep it as JSON; datasets store it as an array of ``shape`` per episode (NaN where an
+    episode did not measure it), so nothing a task measures is lost on the way to a dataset.
+    """
+
+    name: str
+    shape: tuple[int, ...] = ()
+    dtype: str = "float64"
 CARRY_HEIGHT = 0.16  # grasp-frame height for moves above the scene
 
 
@@ -53,6 +66,8 @@ class Task(ABC):
     tool_height: float = 0.01
     #: how far the tool backs out along the force direction before the final lift
     withdraw: float = 0.0
+    #: what ``evaluate()`` measures besides ``goal`` and ``failure`` (one entry per key it returns)
+    measurements: tuple[Measurement, ...] = ()
     #: physics settings while the tool acts (the world runs at PyBullet's defaults before that)
     timestep: float = 1 / 240
     solver_iterations: int = 50

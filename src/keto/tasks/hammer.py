@@ -19,7 +19,7 @@ from __future__ import annotations
 
 
 from keto.sim.pybullet import Sim, p
-from keto.tasks.base import Task
+from keto.tasks.base import Measurement, Task
 
 PEG_SIZE = (0.08, 0.02, 0.02)
 PEG_OUT = 0.04  # how far the peg sticks out of the slot face
@@ -31,6 +31,7 @@ SUCCESS_DISTANCE = 0.01
 
 class Hammer(Task):
     name = "hammer"
+    measurements = (Measurement("peg_driven"),)
     origin = (0.74, 0.10)
     tool_height = 0.01
     solver_iterations = 200

@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 
 from keto.sim.pybullet import Sim
-from keto.tasks.base import Task
+from keto.tasks.base import Measurement, Task
 
 RADIUS, HEIGHT, MASS, FRICTION = 0.025, 0.05, 0.2, 0.5
 SUCCESS_DISTANCE, MAX_SIDEWAYS = 0.20, 0.05
@@ -24,6 +24,7 @@ SUCCESS_DISTANCE, MAX_SIDEWAYS = 0.20, 0.05
 
 class Pull(Task):
     name = "pull"
+    measurements = (Measurement("moved"), Measurement("sideways"))
     # the target point is the far side of the object; force points back toward the robot
     origin = (0.80, 0.10)
     heading = np.pi

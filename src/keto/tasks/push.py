@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 
 from keto.sim.pybullet import Sim
-from keto.tasks.base import Task
+from keto.tasks.base import Measurement, Task
 
 RADIUS, HEIGHT, MASS, FRICTION = 0.02, 0.05, 0.15, 0.5
 SPACING = 0.045
@@ -25,6 +25,7 @@ SUCCESS_DISTANCE = 0.05
 
 class Push(Task):
     name = "push"
+    measurements = (Measurement("moved", (3,)),)
     # the target point is the middle of the row's near edge
     origin = (0.64, 0.10)
     tool_height = 0.01

@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 
 from keto.sim.pybullet import Sim
-from keto.tasks.base import Task
+from keto.tasks.base import Measurement, Task
 
 WIDTH, HEIGHT, LENGTH, WALL = 0.08, 0.052, 0.20, 0.01
 CUBE, CUBE_MASS, FRICTION = 0.035, 0.1, 0.5
@@ -26,6 +26,7 @@ SUCCESS_DISTANCE = 0.01
 
 class Reach(Task):
     name = "reach"
+    measurements = (Measurement("moved"),)
     # the target point is the centre of the cube's near face
     origin = (0.64, 0.10)
     tool_height = 0.005
