@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import functools
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -21,7 +22,9 @@ from keto import perception as P
 from keto.cli import main
 from keto.predict import Options, predict
 
-REAL = Path("/work/shared/real-captures")
+# the authors' real captures are not part of the repository: KETO_REAL_CAPTURES names their folder,
+# else a shared/real-captures folder beside the checkout is used when there is one
+REAL = Path(os.environ.get("KETO_REAL_CAPTURES") or Path(__file__).resolve().parents[2] / "shared" / "real-captures")
 needs_real = pytest.mark.skipif(not (REAL / "keto_hammer_1_depth.npy").is_file(),
                                 reason="the real captures are not available here")
 K = P.Intrinsics(300.0, 300.0, 160.0, 120.0)

@@ -15,7 +15,7 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from keto.errors import KetoError
-from keto.tools import (BUILTIN_SETS, SET_SIZE, Part, Tool, builtin_set, describe_tools, export_set, export_tool,
+from keto.tools import (BUILTIN_SETS, SET_SIZE, SPLIT_SIZES, Part, Tool, builtin_set, describe_tools, export_set, export_tool,
                         generate_tool, load_exported, load_mesh, load_urdf, resolve_tools)
 from keto.tools.generator import OTHER_KINDS
 
@@ -89,13 +89,28 @@ def test_same_tool_in_separate_processes():
     assert outputs[0] == outputs[1] == expected
 
 
-def test_train_and_test_tools_never_coincide(all_tools):
+#: digest of every tool of the four paper sets (train/test x hammer/other); results in RESULTS.md and
+#: every dataset refer to these tools by name, so they must never change
+PAPER_SETS_DIGEST = "4b8792ffa63cd0a3b8dbcddc330828b128ebc74406112e39c5d765f6bce18209"
+
+
+def test_paper_sets_are_pinned(all_tools):
+    digest = hashlib.sha256()
+    for name in ("train/hammer", "train/other", "test/hammer", "test/other"):
+        for tool in all_tools[name]:
+            digest.update(params_hash(tool).encode())
+    assert digest.hexdigest() == PAPER_SETS_DIGEST
+
+
+def test_train_val_and_test_tools_never_coincide(all_tools):
     everything = [params(t) for tools in all_tools.values() for t in tools]
-    assert len(everything) == 4 * SET_SIZE
+    assert len(everything) == 2 * sum(SPLIT_SIZES.values()) == 2 * (300 + 300 + 100)
     assert len(set(everything)) == len(everything)
-    train = {params(t) for name in BUILTIN_SETS if name.startswith("train/") for t in all_tools[name]}
-    test = {params(t) for name in BUILTIN_SETS if name.startswith("test/") for t in all_tools[name]}
-    assert not train & test
+    by_split = {split: {params(t) for name in BUILTIN_SETS if name.startswith(f"{split}/") for t in all_tools[name]}
+                for split in SPLIT_SIZES}
+    assert len(by_split["val"]) == 200
+    assert not by_split["train"] & by_split["test"]
+    assert not by_split["val"] & (by_split["train"] | by_split["test"])
 
 
 def test_sizes_masses_and_resting_pose(all_tools):

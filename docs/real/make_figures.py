@@ -2,10 +2,11 @@
 
 Run from the repository root (about a minute on one core):
 
-    .venv/bin/python docs/real/make_figures.py [CAPTURES_DIR]
+    .venv/bin/python docs/real/make_figures.py CAPTURES_DIR
 
-CAPTURES_DIR defaults to /work/shared/real-captures (see its README.md: depth in 10 m units, hence
-``--depth-scale 10``; Kinect v2 intrinsics, keto predict's default). Each of the 21 runs is the
+CAPTURES_DIR holds the KETO authors' seven captures (StanfordVL/keto @44147b7, keypoints/keto_images)
+as keto_NAME_depth.npy (depth in 10 m units, hence ``--depth-scale 10``) and keto_NAME_rgb.npy;
+the intrinsics are the Kinect v2's, keto predict's default. Each of the 21 runs is the
 plain command line, e.g.
 
     keto predict --task hammer CAPTURES_DIR/keto_hammer_1_depth.npy --depth-scale 10 \\
@@ -99,4 +100,6 @@ def grid(captures: Path) -> None:
 
 
 if __name__ == "__main__":
-    run(Path(sys.argv[1]) if len(sys.argv) > 1 else Path("/work/shared/real-captures"))
+    if len(sys.argv) != 2 or not Path(sys.argv[1]).is_dir():
+        sys.exit("usage: make_figures.py CAPTURES_DIR (a folder with the keto_NAME_depth.npy / _rgb.npy captures)")
+    run(Path(sys.argv[1]))

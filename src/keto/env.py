@@ -30,7 +30,7 @@ from keto.sim.camera import NUM_POINTS, Camera, CameraConfig
 from keto.sim.pybullet import Sim, p
 from keto.sim.robot import FINGER_JOINTS, Panda, PlanningError, Waypoint
 from keto.sim.tool_body import spawn_tool, tool_frame_pose
-from keto.tasks import make_task
+from keto.tasks import TASKS, Measurement, make_task
 from keto.tools.generator import BUILTIN_SETS, builtin_set
 from keto.tools.model import Tool
 
@@ -44,6 +44,11 @@ FINAL_LIFT = 0.05
 #: every value ``failure`` can take in an episode record
 FAILURES = ("no_action", "invalid_action", "spawn_failed", "ik_unreachable", "grasp_failed", "collision",
             "tool_dropped", "task_failed", "error")
+#: what every episode measures whatever the task (the task adds its own, see ``Task.measurements``)
+EPISODE_MEASUREMENTS: tuple[Measurement, ...] = (
+    Measurement("slip"),
+    Measurement("detail", dtype="str"),
+)
 ACTION_LOW = np.array([0.0, -0.7, -0.05, -2 * np.pi, -0.2, -0.9, -2 * np.pi], dtype=np.float32)
 ACTION_HIGH = np.array([1.0, 0.7, 0.2, 2 * np.pi, 1.2, 0.9, 2 * np.pi], dtype=np.float32)
 
@@ -59,6 +64,14 @@ def resolve_tool_list(tools: str | Sequence[Tool]) -> tuple[Tool, ...]:
     if not tools:
         raise ValueError("the tool list is empty")
     return tools
+
+
+def measurements(task: str) -> tuple[Measurement, ...]:
+    """Everything an episode of ``task`` measures besides success, grasp and failure: the
+    episode's own measurements, then the task's. Records and datasets keep exactly these."""
+    if task not in TASKS:
+        raise ValueError(f"unknown task {task!r} (expected one of {', '.join(TASKS)})")
+    return EPISODE_MEASUREMENTS + TASKS[task].measurements
 
 
 class KetoEnv(gym.Env):

@@ -13,7 +13,9 @@ a head can be a different primitive from its handle.
 
 Every tool is a pure function of (split, family, index): the numbers come from a
 ``numpy.random.SeedSequence`` whose spawn key names the three, so the same call builds the
-same tool in any process, and train and test tools come from disjoint streams.
+same tool in any process, and train, validation and test tools come from disjoint streams.
+The validation sets (``val/hammer``, ``val/other``, 100 tools each) are for choosing settings and
+for per-round learning curves, so the test sets are touched only by the final tables.
 """
 
 from __future__ import annotations
@@ -25,9 +27,13 @@ from scipy.spatial.transform import Rotation
 
 from keto.tools.model import Part, Tool
 
-SPLITS = ("train", "test")
+# "val" comes last: a split's position is part of its stream's key, so adding it left the train
+# and test tools bit-identical
+SPLITS = ("train", "test", "val")
 FAMILIES = ("hammer", "other")
 SET_SIZE = 300
+#: tools per family in each split
+SPLIT_SIZES = {"train": SET_SIZE, "test": SET_SIZE, "val": 100}
 #: every built-in set, in the order the CLI lists them
 BUILTIN_SETS = tuple(f"{s}/{f}" for s in SPLITS for f in FAMILIES)
 
@@ -120,11 +126,13 @@ def generate_tool(split: str, family: str, index: int) -> Tool:
 
 
 @lru_cache(maxsize=16)
-def builtin_set(name: str, count: int = SET_SIZE) -> tuple[Tool, ...]:
-    """The first ``count`` tools of a built-in set such as ``test/hammer``."""
+def builtin_set(name: str, count: int | None = None) -> tuple[Tool, ...]:
+    """The first ``count`` tools (default: all) of a built-in set such as ``test/hammer``."""
     if name not in BUILTIN_SETS:
         raise ValueError(f"unknown tool set {name!r} (built-in sets: {', '.join(BUILTIN_SETS)})")
-    if not 0 < count <= SET_SIZE:
-        raise ValueError(f"a built-in set has {SET_SIZE} tools; asked for {count}")
     split, family = name.split("/")
+    size = SPLIT_SIZES[split]
+    count = size if count is None else count
+    if not 0 < count <= size:
+        raise ValueError(f"the built-in set {name} has {size} tools; asked for {count}")
     return tuple(generate_tool(split, family, i) for i in range(count))

@@ -29,7 +29,7 @@ from scipy.spatial.transform import Rotation
 
 from keto.errors import KetoError
 from keto.tools.export import MANIFEST_NAME, is_exported, load_exported
-from keto.tools.generator import BUILTIN_SETS, SET_SIZE, SPLITS, builtin_set
+from keto.tools.generator import BUILTIN_SETS, SPLIT_SIZES, SPLITS, builtin_set
 from keto.tools.loading import MESH_SUFFIXES, load_mesh, load_urdf, urdf_mesh_files
 from keto.tools.model import Tool
 
@@ -42,14 +42,15 @@ def _builtin(spec: str) -> tuple[Tool, ...] | None:
     name, sep, count_text = spec.partition(":")
     if name not in BUILTIN_SETS:
         return None
-    count = SET_SIZE
+    size = SPLIT_SIZES[name.split("/")[0]]
+    count = size
     if sep:
         try:
             count = int(count_text)
         except ValueError:
-            raise KetoError(f"bad tool count {count_text!r} in {spec!r} (expected a whole number 1-{SET_SIZE})") from None
-        if not 1 <= count <= SET_SIZE:
-            raise KetoError(f"bad tool count {count} in {spec!r}: a built-in set has {SET_SIZE} tools (use 1-{SET_SIZE})")
+            raise KetoError(f"bad tool count {count_text!r} in {spec!r} (expected a whole number 1-{size})") from None
+        if not 1 <= count <= size:
+            raise KetoError(f"bad tool count {count} in {spec!r}: {name} has {size} tools (use 1-{size})")
     return builtin_set(name, count)
 
 
