@@ -16,13 +16,16 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 import keto
-from keto.env import FAILURES, KetoEnv
+from keto.env import FAILURES, KetoEnv, measurements
 from keto.errors import KetoError
 from keto.evaluation import EvalConfig, policy_rng, run_episode
 from keto.keypoints import Keypoints
-from keto.policies.base import keypoints_to_action
 from keto.policies import make_policy
+from keto.policies.base import keypoints_to_action
 from keto.sim.camera import NUM_POINTS, CameraConfig
+from keto.sim.pybullet import p
+from keto.tasks import TASKS
+from keto.tasks.contacts import PHASES
 from keto.tasks.hammer import Hammer
 from keto.tools import builtin_set, export_tool, load_mesh, load_urdf
 
@@ -210,7 +213,7 @@ def test_noop_never_succeeds(task):
     assert record["grasped"] is False
 
 
-@pytest.mark.parametrize("task", ["hammer", "push", "reach"])
+@pytest.mark.parametrize("task", ["hammer", "push", "reach", "pull"])
 def test_oracle_succeeds_on_an_easy_episode(task):
     record = run_episode(EvalConfig(task=task, policy="oracle", tools="test/hammer", episodes=1), 0)
     assert record["success"] is True, record
@@ -276,19 +279,136 @@ def test_hammer_peg_needs_a_strike_not_a_steady_push(hammer_env, monkeypatch):
     assert pushed["success"] is False and pushed["failure"] == "task_failed"
 
 
-def test_reach_with_the_hand_in_the_tunnel_fails():
-    env = KetoEnv("reach", "test/hammer")
+def _hand_first(env: KetoEnv, task: str, seed: int) -> dict:
+    """The oracle's episode with function point = grasp point: the hand itself goes to the target."""
+    obs, _ = env.reset(seed=seed, options={"tool_index": 0})
+    kp = make_policy("oracle", task).keypoints(obs, policy_rng(seed), env.privileged())
+    hand_first = Keypoints(kp.grasp, kp.grasp_yaw, kp.grasp.copy(), kp.grasp + (kp.effect - kp.function))
+    return env.step(keypoints_to_action(hand_first, obs["target"].astype(float), obs["receiver"].astype(float)))[4]
+
+
+def _robot_links(env: KetoEnv) -> set[str]:
+    robot, client = env.sim.body("robot"), env.sim.client
+    return {p.getJointInfo(robot, j, physicsClientId=client)[12].decode()
+            for j in range(p.getNumJoints(robot, physicsClientId=client))}
+
+
+@pytest.mark.parametrize("task, seed", [("reach", 0), ("hammer", 1), ("push", 2)])
+def test_the_hand_on_the_target_fails_as_robot_contact(task, seed):
+    env = KetoEnv(task, "test/hammer")
     try:
-        obs, _ = env.reset(seed=0, options={"tool_index": 0})
-        kp = make_policy("oracle", "reach").keypoints(obs, policy_rng(0), env.privileged())
-        # function point = grasp point: the final pose puts the hand itself on the target
-        hand_first = Keypoints(kp.grasp, kp.grasp_yaw, kp.grasp.copy(), kp.grasp + (kp.effect - kp.function))
-        action = keypoints_to_action(hand_first, obs["target"].astype(float), obs["receiver"].astype(float))
-        outcome = env.step(action)[4]
+        outcome = _hand_first(env, task, seed)
+        links = _robot_links(env)
     finally:
         env.close()
     assert outcome["success"] is False
-    assert outcome["failure"] in ("collision", "task_failed"), outcome
+    assert outcome["failure"] == "robot_contact", outcome
+    assert outcome["contact_link"] in links and outcome["contact_link"].startswith("panda_")
+    names = set(TASKS[task].fixtures) | set(TASKS[task].objects)
+    assert outcome["contact_body"] in names
+    assert outcome["contact_phase"] in PHASES[2:]  # the hand reached the scene with the tool held
+    if task != "reach":  # the hand moved the objects it touched: the goal alone would have counted
+        assert outcome["goal"] is True and outcome["held"] is True
+        assert max(outcome["robot_contact_steps"]) > 0
+
+
+def test_push_hand_moving_a_cylinder_the_tool_never_touched_is_recorded():
+    env = KetoEnv("push", "test/hammer")
+    try:
+        outcome = _hand_first(env, "push", 2)
+    finally:
+        env.close()
+    hand_only = [i for i in range(3) if outcome["tool_contact_steps"][i] == 0]
+    assert hand_only, outcome
+    for i in hand_only:
+        assert outcome["robot_contact_steps"][i] > 0 and outcome["moved"][i] >= 0.05
+
+
+def test_oracle_push_moves_every_cylinder_with_the_tool_alone():
+    env = KetoEnv("push", "test/hammer")
+    try:
+        _, action = oracle_action(env, "push", 0)
+        outcome = env.step(action)[4]
+    finally:
+        env.close()
+    assert outcome["success"] is True and outcome["failure"] is None
+    assert outcome["robot_contact_steps"] == [0, 0, 0]
+    assert min(outcome["tool_contact_steps"]) > 0
+    assert outcome["contact_link"] == outcome["contact_body"] == outcome["contact_phase"] == ""
+    # planar displacement over the whole action covers the push along the force direction
+    assert all(m >= a - 1e-9 for m, a in zip(outcome["object_moved"], outcome["moved"], strict=True))
+    assert max(outcome["tilt"]) < 30 and outcome["toppled"] == [False, False, False]
+    assert 0.0 <= outcome["slip"] < 0.02 and 0.0 <= outcome["slip_angle"] < 15.0
+
+
+@pytest.mark.parametrize("where", ["on_its_side", "off_the_table"])
+def test_push_a_toppled_cylinder_fails(where):
+    env = KetoEnv("push", "test/hammer")
+    try:
+        obs, action = oracle_action(env, "push", 0)
+        body = env.sim.body("cylinder2")
+        position, _ = env.sim.pose(body)
+        if where == "on_its_side":  # lying across the push direction, beside the row
+            pose = ([position[0], position[1] + 0.03, 0.02], p.getQuaternionFromEuler([np.pi / 2, 0.0, 0.0]))
+        else:  # past the table's edge: it falls
+            pose = ([position[0], 0.85, position[2]], [0.0, 0.0, 0.0, 1.0])
+        p.resetBasePositionAndOrientation(body, pose[0], pose[1], physicsClientId=env.sim.client)
+        outcome = env.step(action)[4]
+    finally:
+        env.close()
+    assert outcome["failure"] == "object_toppled", outcome
+    assert outcome["success"] is False and outcome["toppled"][2] is True
+    assert outcome["toppled"][:2] == [False, False]
+    if where == "on_its_side":
+        assert outcome["tilt"][2] > 60
+
+
+def test_grasp_failure_ranks_before_robot_contact(hammer_env):
+    env = hammer_env
+    obs, _ = env.reset(seed=0, options={"tool_index": 0})
+    # close the empty hand on the peg's free end: the hand touches a fixture while grasping
+    target = obs["target"].astype(float)
+    outcome = env.step(np.array([target[0] - 0.01, target[1], target[2], 0.0, 0.3, 0.25, 0.0]))[4]
+    assert outcome["failure"] == "grasp_failed", outcome
+    assert outcome["contact_phase"] in ("grasp", "lift") and outcome["contact_body"] in ("peg", "slot")
+
+
+def _assert_declared(task: str, outcome: dict) -> None:
+    """Exactly the declared measurements, each None (not measured) or of its shape and dtype."""
+    declared = measurements(task)
+    assert set(outcome) - {"success", "grasped", "failure"} == {m.name for m in declared}
+    kinds = {"float64": float, "int64": int, "bool": bool, "str": str}
+    for m in declared:
+        value = outcome[m.name]
+        if value is None:
+            continue
+        assert np.shape(value) == m.shape, m
+        for item in np.asarray(value, dtype=object).ravel() if m.shape else [value]:
+            assert type(item) is kinds[m.dtype], (m, value)
+
+
+@pytest.mark.parametrize("task", ["hammer", "push", "reach", "pull"])
+def test_every_outcome_holds_exactly_the_declared_measurements(task):
+    declared = measurements(task)
+    assert len({m.name for m in declared}) == len(declared)
+    assert declared[-len(TASKS[task].all_measurements()):] == TASKS[task].all_measurements()  # no world needed
+    env = KetoEnv(task, "test/hammer")
+    try:
+        _, action = oracle_action(env, task, 0)
+        acted = env.step(action)[4]
+        _assert_declared(task, acted)
+        assert acted["success"] is True
+        assert all(acted[m.name] is not None for m in measurements(task)), acted  # an acting episode measures all
+        n = len(TASKS[task].objects)
+        assert len(acted["tool_contact_steps"]) == n and n >= 1
+        env.reset(seed=0)
+        invalid = env.step(np.full(7, np.nan))[4]  # nothing moved, so nothing was measured
+        _assert_declared(task, invalid)
+        assert invalid["detail"] == ""
+        assert all(value is None for key, value in invalid.items() if key not in ("success", "grasped", "failure",
+                                                                                 "detail")), invalid
+    finally:
+        env.close()
 
 
 # ------------------------------------------------------------------------------- user tools

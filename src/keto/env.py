@@ -12,7 +12,9 @@ An episode:
 
 The whole motion is planned (inverse kinematics, checked by forward kinematics) before anything
 moves; an unreachable pose fails the episode with ``failure="ik_unreachable"``. Every mishap is a
-recorded outcome, never an exception: see :data:`FAILURES`.
+recorded outcome, never an exception: see :data:`FAILURES`. From the grasp descent to the end
+of the final lift the task's no-touch rule watches every physics step (:mod:`keto.tasks.base`):
+success comes from the tool alone.
 
 Observation: ``points`` (1024 x 3 world-frame tool cloud), ``target`` and ``receiver`` (the
 task's environment keypoints). Action (7 numbers): grasp x, y, z, yaw, then x_T, y_T, theta_T.
@@ -31,6 +33,7 @@ from keto.sim.pybullet import Sim, p
 from keto.sim.robot import FINGER_JOINTS, Panda, PlanningError, Waypoint
 from keto.sim.tool_body import spawn_tool, tool_frame_pose
 from keto.tasks import TASKS, Measurement, make_task
+from keto.tasks.contacts import ContactMonitor
 from keto.tools.generator import BUILTIN_SETS, builtin_set
 from keto.tools.model import Tool
 
@@ -41,12 +44,17 @@ MIN_PIXELS = 100
 GRASP_APPROACH = 0.06  # the hand starts this far above the grasp
 LIFT_HEIGHT = 0.16
 FINAL_LIFT = 0.05
-#: every value ``failure`` can take in an episode record
-FAILURES = ("no_action", "invalid_action", "spawn_failed", "ik_unreachable", "grasp_failed", "collision",
-            "tool_dropped", "task_failed", "error")
-#: what every episode measures whatever the task (the task adds its own, see ``Task.measurements``)
+#: every value ``failure`` can take in an episode record; when several apply the first in this
+#: order wins (``error`` is the runner's: an exception inside one episode)
+FAILURES = ("spawn_failed", "invalid_action", "no_action", "ik_unreachable", "grasp_failed", "robot_contact",
+            "object_toppled", "tool_dropped", "task_failed", "error")
+#: what every episode measures whatever the task (the task adds its own, see ``Task.all_measurements``);
+#: an episode that did not get as far as measuring one holds None there
 EPISODE_MEASUREMENTS: tuple[Measurement, ...] = (
-    Measurement("slip"),
+    Measurement("goal", dtype="bool"),  # the task's own goal check, whatever the rules said
+    Measurement("held", dtype="bool"),  # the tool still in the hand after the final lift
+    Measurement("slip"),  # m, the tool's shift in the hand from just after the grasp to the end
+    Measurement("slip_angle"),  # degrees, the tool's turn in the hand over the same interval
     Measurement("detail", dtype="str"),
 )
 ACTION_LOW = np.array([0.0, -0.7, -0.05, -2 * np.pi, -0.2, -0.9, -2 * np.pi], dtype=np.float32)
@@ -71,7 +79,7 @@ def measurements(task: str) -> tuple[Measurement, ...]:
     episode's own measurements, then the task's. Records and datasets keep exactly these."""
     if task not in TASKS:
         raise ValueError(f"unknown task {task!r} (expected one of {', '.join(TASKS)})")
-    return EPISODE_MEASUREMENTS + TASKS[task].measurements
+    return EPISODE_MEASUREMENTS + TASKS[task].all_measurements()
 
 
 class KetoEnv(gym.Env):
@@ -122,7 +130,7 @@ class KetoEnv(gym.Env):
                        visual=self.visual, color=(0.85, 0.85, 0.8, 1))
         self.robot = Panda(sim, visual=self.visual)
         self.task.build(sim, rng)
-        self._outcome = {"failure": None, "grasped": False, "held": False, "stepped": False}
+        self._outcome = {"failure": None, "grasped": False, "stepped": False, "acted": False, "detail": ""}
         position = np.append(SPAWN_CENTRE + rng.uniform(-SPAWN_JITTER, SPAWN_JITTER, 2), TABLE_TOP + 0.003)
         yaw = float(rng.uniform(-np.pi, np.pi))
         body = spawn_tool(sim, self.tool, position, yaw, visual=True)
@@ -167,21 +175,33 @@ class KetoEnv(gym.Env):
 
     # -- the single source of success -----------------------------------------------------------------
     def evaluate(self) -> dict[str, Any]:
-        """The episode's outcome: ``success``, ``grasped``, ``held``, ``failure`` and measurements."""
-        out = dict(self._outcome)
-        task = self.task.evaluate() if out.get("acted") else {"goal": False}
-        failure = out["failure"] or task.get("failure")
-        if failure is None and not out.pop("stepped", False):
+        """The episode's outcome: ``success``, ``grasped``, ``failure`` and every measurement of
+        :func:`measurements`, None where the episode did not get as far as measuring it (the
+        task's measurements, ``goal``, ``held`` and slip before the tool acted; the contact
+        measurements before the robot moved).
+
+        ``failure`` is the first reason that applies, in the order of :data:`FAILURES`.
+        """
+        state = self._outcome
+        out: dict[str, Any] = dict.fromkeys(m.name for m in measurements(self.task.name))
+        out.update({k: v for k, v in state.items() if k in out})
+        task = self.task.evaluate() if state["acted"] else {}
+        rules = self.task.rules()
+        out.update({k: v for k, v in {**rules, **task}.items() if k != "failure"})
+        goal, held = bool(task.get("goal", False)), bool(state.get("held", False))
+        if state["acted"]:
+            out.update(goal=goal, held=held)
+        if state["failure"] is not None:
+            failure = state["failure"]
+        elif not state["stepped"]:
             failure = "no_action"
-        if failure is None and not out["held"]:
+        else:
+            failure = rules.get("failure") or task.get("failure")
+        if failure is None and not held:
             failure = "tool_dropped"
-        if failure is None and not task["goal"]:
+        if failure is None and not goal:
             failure = "task_failed"
-        out.update({k: v for k, v in task.items() if k != "failure"})
-        out["failure"] = failure
-        out["success"] = bool(failure is None and task["goal"] and out["held"])
-        out.pop("acted", None)
-        out.pop("stepped", None)
+        out.update(success=failure is None, grasped=bool(state["grasped"]), failure=failure)
         return out
 
     # -- internals ------------------------------------------------------------------------------------
@@ -235,15 +255,28 @@ class KetoEnv(gym.Env):
             stroke = robot.plan([stroke_path])
             end_pos, _ = robot.pose_command
             back = end_pos - task.withdraw * task.frame.direction()
-            retreat = robot.plan([Waypoint(back, grasp_yaw + turn, 0.3),
-                                  Waypoint(back + np.array([0.0, 0.0, FINAL_LIFT]), grasp_yaw + turn, 0.3)])
+            # planned in two parts for the phases; the plans chain, so the joint targets are
+            # those of one plan through both waypoints
+            retreat = robot.plan([Waypoint(back, grasp_yaw + turn, 0.3)])
+            final_lift = robot.plan([Waypoint(back + np.array([0.0, 0.0, FINAL_LIFT]), grasp_yaw + turn, 0.3)])
         except PlanningError as err:
             out["failure"] = err.reason
             out["detail"] = str(err)
             return
-        sim = self.sim
+        contacts = task.watch(robot.body, self.sim.body("tool"))
+        try:
+            self._run(descend, lift, approach, stroke, retreat, final_lift, contacts)
+        finally:
+            task.unwatch()
+
+    def _run(self, descend: list, lift: list, approach: list, stroke: list, retreat: list, final_lift: list,
+             contacts: ContactMonitor) -> None:
+        """Execute the planned action, telling the contact monitor which phase each step is in."""
+        out, sim, robot, task = self._outcome, self.sim, self.robot, self.task
+        contacts.phase = "grasp"
         robot.follow(descend)
         robot.gripper(closed=True, steps=48)  # the fingers close at 0.2 m/s: 4 cm in 0.2 s
+        contacts.phase = "lift"
         robot.follow(lift)
         sim.step(12)
         out["grasped"] = self._held()
@@ -254,15 +287,24 @@ class KetoEnv(gym.Env):
         task.start_action()
         sim.step_callbacks.append(task.on_step)
         out["acted"] = True
+        contacts.phase = "approach"
         robot.follow(approach)
         # the task's physics settings (the peg's stick-slip needs 200 solver iterations) only
         # while the tool acts: they cost 3x per step
         sim.configure(task.timestep, task.solver_iterations)
+        contacts.phase = "stroke"
         robot.follow(stroke)
+        contacts.phase = "settle"
         sim.step(30)  # let the objects come to rest before leaving
+        contacts.phase = "retreat"
         robot.follow(retreat)
+        contacts.phase = "final_lift"
+        robot.follow(final_lift)
         sim.step(12)
         sim.step_callbacks.remove(task.on_step)
         out["held"] = self._held()
-        moved = self._tool_in_hand()
-        out["slip"] = float(np.linalg.norm(moved[:3] - in_hand[:3]))
+        now = self._tool_in_hand()
+        out["slip"] = float(np.linalg.norm(now[:3] - in_hand[:3]))
+        # the turn between the two hand-frame orientations of the tool
+        dot = min(1.0, abs(float(np.dot(now[3:], in_hand[3:]))))
+        out["slip_angle"] = float(np.degrees(2.0 * np.arccos(dot)))

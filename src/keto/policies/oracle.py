@@ -16,7 +16,9 @@ Per task (d is the handle axis pointing toward the head, a the handle axis):
   behind it as the other parts allow, so the handle reaches into the tunnel while the hand stays
   out; effect along the handle toward that end.
 * **pull**: function point on the inner face of the head on its longer side, just beside the
-  handle, so the object sits in the hook; grasp near the centre of mass; effect back along the
+  handle, so the object sits in the hook; grasp near the centre of mass but at least
+  ``PULL_GRASP_DISTANCE`` behind the function point (else as far behind as the handle allows),
+  so the fingers pass clear of the object (the robot must not touch it); effect back along the
   handle.
 """
 
@@ -39,6 +41,9 @@ LINE_BAND = 0.008
 MIN_GRASP_HEIGHT = 0.015  # fingertips reach 1.1 cm below the grasp frame
 REACH_TIP_DISTANCE = 0.13  # tip ahead of the grasp: the hand stays out of the tunnel
 HOOK_CLEARANCE = 0.025 + 0.012  # pull object's radius + clearance beside the handle
+#: the object beside the handle lies 4-9 cm behind the function point while the tool lands;
+#: the fingers' own half-length and a margin make 12 cm (closer grasps graze it on 16 of 20 tools)
+PULL_GRASP_DISTANCE = 0.12
 
 
 @lru_cache(maxsize=2048)
@@ -112,7 +117,14 @@ class OraclePolicy(KeypointPolicy):
         if len(band) == 0:
             band = head
         inner = float(np.min(d * g.along(band))) * d
-        s = g.grasp_near(g.com_along)
+        clear = g.clear_grasps()
+        behind = [v for v in clear if d * (inner - v) >= PULL_GRASP_DISTANCE]
+        if behind:
+            s = min(behind, key=lambda v: abs(v - g.com_along))
+        elif clear:
+            s = max(clear, key=lambda v: d * (inner - v))
+        else:
+            s = g.grasp_near(g.com_along)
         return g.keypoints(s, g.point(inner, offset), -d * g.axis)
 
 

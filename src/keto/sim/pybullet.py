@@ -1,8 +1,9 @@
 """A thin wrapper that owns one headless PyBullet client.
 
 Everything in keto talks to PyBullet through a :class:`Sim`: it holds the client id, names the
-bodies it created, runs per-step callbacks (a task's stick-slip peg, contact monitors) and
-counts where wall time goes (physics, rendering, inverse kinematics) for the benchmarks.
+bodies it created, runs per-step callbacks (a task's stick-slip peg before each step, contact
+monitors after it) and counts where wall time goes (physics, rendering, inverse kinematics,
+monitors) for the benchmarks.
 
 Only ``DIRECT`` mode is used: keto runs headless on laptops and clusters alike.
 """
@@ -46,6 +47,8 @@ class Sim:
         self.solver_iterations = solver_iterations
         self.bodies: dict[str, int] = {}
         self.step_callbacks: list[Callable[[], None]] = []
+        #: run after every step: they see the contacts that step produced
+        self.after_step_callbacks: list[Callable[[], None]] = []
         self.steps = 0
         self.timings: dict[str, float] = defaultdict(float)
         self.base_settings = (timestep, solver_iterations)
@@ -60,6 +63,7 @@ class Sim:
         self.configure(*self.base_settings)
         self.bodies.clear()
         self.step_callbacks.clear()
+        self.after_step_callbacks.clear()
         self.steps = 0
 
     def configure(self, timestep: float, solver_iterations: int) -> None:
@@ -142,14 +146,23 @@ class Sim:
 
     # -- time -----------------------------------------------------------------------------------
     def step(self, count: int = 1) -> None:
-        """Advance physics, running the per-step callbacks before each step."""
+        """Advance physics, running ``step_callbacks`` before and ``after_step_callbacks`` after
+        each step (their time is counted as ``monitors``, not ``physics``)."""
         start = time.perf_counter()
+        monitors = 0.0
         for _ in range(count):
             for callback in self.step_callbacks:
                 callback()
             p.stepSimulation(physicsClientId=self.client)
+            if self.after_step_callbacks:
+                begin = time.perf_counter()
+                for callback in self.after_step_callbacks:
+                    callback()
+                monitors += time.perf_counter() - begin
         self.steps += count
-        self.timings["physics"] += time.perf_counter() - start
+        self.timings["physics"] += time.perf_counter() - start - monitors
+        if monitors:
+            self.timings["monitors"] += monitors
 
     @contextlib.contextmanager
     def timed(self, key: str) -> Iterator[None]:

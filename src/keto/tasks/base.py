@@ -2,8 +2,16 @@
 
 A task owns its scene objects, its two environment keypoints (the target point x_t where the
 tool must touch and the receiver point x_r, with x_r - x_t the direction of the wanted force),
-its motion template, per-step physics hooks and one ``evaluate()`` dict that is the only source
-of success.
+its motion template, per-step physics hooks and one ``evaluate()`` dict with its goal check.
+
+**The no-touch rule, shared by every task.** A task names its ``fixtures``, the bodies the robot
+must never touch, and its ``objects``, the things the tool should move. From the start of the
+robot's motion (the grasp descent) to the end of the episode (after the final lift), any contact
+of any robot link with any link of a fixture fails the episode as ``robot_contact``; the record
+keeps the first such contact's robot link, what it touched and the phase (``contact_link``,
+``contact_body``, ``contact_phase``). Over the same interval the record counts, per object, the
+physics steps the tool and the robot touched it (``tool_contact_steps``, ``robot_contact_steps``)
+and measures its planar displacement (``object_moved``). See :mod:`keto.tasks.contacts`.
 
 Layouts are written in a *task frame*: origin at the target point on the table, +x along the
 force direction. With ``layout="fixed"`` (the paper's protocol) the task frame sits at the
@@ -14,11 +22,13 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from keto.sim.pybullet import Sim, p
 from keto.sim.robot import Waypoint
+from keto.tasks.contacts import ContactMonitor, Part
 
 LAYOUTS = ("fixed", "random")
 
@@ -27,8 +37,9 @@ LAYOUTS = ("fixed", "random")
 class Measurement:
     """One number (or fixed-size array of numbers) a task reports about an episode.
 
-    Records keep it as JSON; datasets store it as an array of ``shape`` per episode (NaN where an
-    episode did not measure it), so nothing a task measures is lost on the way to a dataset.
+    Records keep it as JSON (None where an episode did not get as far as measuring it); datasets
+    store it as an array of ``shape`` per episode (a fill value for None, see
+    :mod:`keto.data.schema`), so nothing a task measures is lost on the way to a dataset.
     """
 
     name: str
@@ -68,6 +79,10 @@ class Task(ABC):
     withdraw: float = 0.0
     #: what ``evaluate()`` measures besides ``goal`` and ``failure`` (one entry per key it returns)
     measurements: tuple[Measurement, ...] = ()
+    #: sim body names the robot must never touch, any link of them (the no-touch rule)
+    fixtures: tuple[str, ...] = ()
+    #: what the tool should move; per-object measurements follow this order
+    objects: tuple[str, ...] = ()
     #: physics settings while the tool acts (the world runs at PyBullet's defaults before that)
     timestep: float = 1 / 240
     solver_iterations: int = 50
@@ -78,6 +93,22 @@ class Task(ABC):
         self.layout = layout
         self.sim: Sim | None = None
         self.frame = Frame(np.array(self.origin, dtype=float), self.heading)
+        self.contacts: ContactMonitor | None = None
+        self._watch_start: list[np.ndarray] = []
+
+    @classmethod
+    def rule_measurements(cls) -> tuple[Measurement, ...]:
+        """What the no-touch rule records for every task (per-object entries sized by ``objects``)."""
+        n = len(cls.objects)
+        return (Measurement("contact_link", dtype="str"), Measurement("contact_body", dtype="str"),
+                Measurement("contact_phase", dtype="str"),
+                Measurement("tool_contact_steps", (n,), "int64"), Measurement("robot_contact_steps", (n,), "int64"),
+                Measurement("object_moved", (n,)))
+
+    @classmethod
+    def all_measurements(cls) -> tuple[Measurement, ...]:
+        """The rule's measurements, then the task's own: everything the task part of a record holds."""
+        return cls.rule_measurements() + cls.measurements
 
     # -- scene ----------------------------------------------------------------------------------
     def build(self, sim: Sim, rng: np.random.Generator) -> None:
@@ -89,6 +120,9 @@ class Task(ABC):
             origin = origin + rng.uniform(-0.02, 0.02, 2)
             yaw = yaw + rng.uniform(-1, 1) * np.deg2rad(10)
         self.frame = Frame(origin, yaw)
+        self.contacts = None
+        self._watch_start = []
+        self._start = None
         self.load_scene(sim)
 
     @abstractmethod
@@ -134,17 +168,58 @@ class Task(ABC):
             Waypoint(np.array([post[0], post[1], z]), final_yaw, speed),
         ]
 
-    # -- per step and outcome ---------------------------------------------------------------------
-    def on_step(self) -> None:
-        """Called before every physics step of the action (stick-slip, contact monitors)."""
+    # -- the no-touch rule -------------------------------------------------------------------------
+    def object_part(self, name: str) -> Part:
+        """The body and link of task object ``name`` (a body's base unless a task says otherwise)."""
+        assert self.sim is not None
+        return Part(name, self.sim.body(name))
 
-    def start_action(self) -> None:
+    def watch(self, robot: int, tool: int) -> ContactMonitor:
+        """Start the no-touch rule and the contact counts; the caller sets ``phase`` on the monitor."""
+        sim = self.sim
+        assert sim is not None
+        parts = [self.object_part(n) for n in self.objects]
+        fixtures = {sim.body(n): n for n in self.fixtures}
+        self.contacts = ContactMonitor(sim, robot, tool, fixtures, parts)
+        self._watch_start = [part.position(sim) for part in parts]
+        sim.after_step_callbacks.append(self.contacts)
+        return self.contacts
+
+    def unwatch(self) -> None:
+        """Stop watching (the counts and the first contact stay)."""
+        if self.sim is not None and self.contacts in self.sim.after_step_callbacks:
+            self.sim.after_step_callbacks.remove(self.contacts)
+
+    def rules(self) -> dict[str, Any]:
+        """The rule's measurements (none before :meth:`watch`; ``""`` contact fields: no contact)
+        and, when the robot touched a fixture, ``failure="robot_contact"``."""
+        monitor = self.contacts
+        if monitor is None:
+            return {}
+        assert self.sim is not None
+        out: dict[str, Any] = {"contact_link": "", "contact_body": "", "contact_phase": "",
+                               "tool_contact_steps": monitor.tool_steps.tolist(),
+                               "robot_contact_steps": monitor.robot_steps.tolist(),
+                               "object_moved": [float(np.linalg.norm((part.position(self.sim) - start)[:2]))
+                                                for part, start in zip(monitor.objects, self._watch_start, strict=True)]}
+        if monitor.first is not None:
+            out.update(contact_link=monitor.first.link, contact_body=monitor.first.body,
+                       contact_phase=monitor.first.phase, failure="robot_contact")
+        return out
+
+    # -- per step and outcome ---------------------------------------------------------------------
+    def on_step(self) -> None:  # noqa: B027 (an optional hook: most tasks need none)
+        """Called before every physics step of the action (the hammer's stick-slip peg)."""
+
+    def start_action(self) -> None:  # noqa: B027 (an optional hook)
         """Called once when the robot starts its task motion (after the grasp and lift)."""
 
     @abstractmethod
     def evaluate(self) -> dict:
-        """Task-specific outcome: must contain ``goal`` (bool) and may add measurements and a
-        ``failure`` reason (e.g. ``"collision"``) that overrides a plain ``"task_failed"``."""
+        """The task's own goal check, called only after the robot acted: ``goal`` (bool), every
+        entry of ``measurements``, and optionally a ``failure`` reason of the task's own rules
+        (e.g. ``"object_toppled"``), which ranks after ``robot_contact`` and before
+        ``tool_dropped`` and ``task_failed``."""
 
     # -- helpers ----------------------------------------------------------------------------------
     def along(self, displacement: np.ndarray) -> float:

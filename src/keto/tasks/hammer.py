@@ -6,20 +6,31 @@ The robot grasps the tool and strikes the peg's free end along the slot axis.
 **Randomisations.** The tool (drawn by the caller), its drop pose; with ``layout="random"`` the
 slot's position (+-2 cm) and heading (+-10 degrees).
 
-**Success conditions.** The peg moved at least 1 cm further into the slot, no part of the robot
-touched the slot, and the tool is still held at the end.
+**Success conditions.** All of these, checked in this order (the first that fails names the
+episode's ``failure``):
+
+1. The grasp held the tool after the lift (else ``grasp_failed``).
+2. No link of the robot touched the slot or the peg (the fixtures: one body, the peg is its
+   link) at any physics step from the start of the grasp descent to the end of the final lift
+   (else ``robot_contact``; the first contact's link, body and phase are recorded).
+3. Both fingers still touch the tool, and the tool not the table, after the final lift (else
+   ``tool_dropped``).
+4. The peg moved at least 1 cm further into the slot between the end of the lift and the end
+   of the episode (``peg_driven``; else ``task_failed``).
+
+The tool's shift and turn in the hand (``slip``, ``slip_angle``) are recorded, not judged.
 
 The peg is a stick-slip joint: it holds against 60 N while (nearly) at rest and gives way with
 10 N once moving. 60 N is more than the grasp can push (about 42 N before the tool slides in the
 hand) and 10 N less, so a steady push cannot drive it and a strike can. This needs 200 solver
-iterations (``measured-here.md`` section 8.1).
+iterations.
 """
 
 from __future__ import annotations
 
-
 from keto.sim.pybullet import Sim, p
 from keto.tasks.base import Measurement, Task
+from keto.tasks.contacts import Part
 
 PEG_SIZE = (0.08, 0.02, 0.02)
 PEG_OUT = 0.04  # how far the peg sticks out of the slot face
@@ -32,6 +43,8 @@ SUCCESS_DISTANCE = 0.01
 class Hammer(Task):
     name = "hammer"
     measurements = (Measurement("peg_driven"),)
+    fixtures = ("slot",)
+    objects = ("peg",)
     origin = (0.74, 0.10)
     tool_height = 0.01
     solver_iterations = 200
@@ -63,8 +76,11 @@ class Hammer(Task):
                          physicsClientId=sim.client)
         sim.add("slot", body)
         self._slot = body
-        self._touched_slot = False
         self._set_friction(STATIC_FORCE)
+
+    def object_part(self, name: str) -> Part:
+        # the peg is the slot body's one link
+        return Part(name, self._slot, 0) if name == "peg" else super().object_part(name)
 
     def _set_friction(self, force: float) -> None:
         p.setJointMotorControl2(self._slot, 0, p.VELOCITY_CONTROL, targetVelocity=0.0, force=force,
@@ -83,12 +99,7 @@ class Hammer(Task):
     def on_step(self) -> None:
         speed = abs(p.getJointState(self._slot, 0, physicsClientId=self.sim.client)[1])
         self._set_friction(STATIC_FORCE if speed < STICK_SPEED else KINETIC_FORCE)
-        if not self._touched_slot and self.sim.in_contact("robot", "slot"):
-            self._touched_slot = True
 
     def evaluate(self) -> dict:
-        driven = self.peg_position() - getattr(self, "_start", 0.0)
-        out = {"goal": driven >= SUCCESS_DISTANCE, "peg_driven": driven}
-        if self._touched_slot:
-            out["failure"] = "collision"
-        return out
+        driven = self.peg_position() - self._start
+        return {"goal": driven >= SUCCESS_DISTANCE, "peg_driven": driven}

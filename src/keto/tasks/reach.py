@@ -7,8 +7,19 @@ it must hold the tool so that a thin part enters the tunnel and pushes the cube 
 **Randomisations.** The tool and its drop pose; with ``layout="random"`` the tunnel's position
 (+-2 cm) and heading (+-10 degrees).
 
-**Success conditions.** The cube moved at least 1 cm along the tunnel, no part of the robot
-touched the tunnel, and the tool is still held at the end (``measured-here.md`` section 8.3).
+**Success conditions.** All of these, checked in this order (the first that fails names the
+episode's ``failure``):
+
+1. The grasp held the tool after the lift (else ``grasp_failed``).
+2. No link of the robot touched either wall, the ceiling or the cube (the fixtures) at any
+   physics step from the start of the grasp descent to the end of the final lift (else
+   ``robot_contact``; the first contact's link, body and phase are recorded).
+3. Both fingers still touch the tool, and the tool not the table, after the final lift (else
+   ``tool_dropped``).
+4. The cube moved at least 1 cm along the tunnel (projected on the poke direction) between the
+   end of the lift and the end of the episode (``moved``; else ``task_failed``).
+
+The tool's shift and turn in the hand (``slip``, ``slip_angle``) are recorded, not judged.
 """
 
 from __future__ import annotations
@@ -27,6 +38,8 @@ SUCCESS_DISTANCE = 0.01
 class Reach(Task):
     name = "reach"
     measurements = (Measurement("moved"),)
+    fixtures = ("wall_left", "wall_right", "ceiling", "cube")
+    objects = ("cube",)
     # the target point is the centre of the cube's near face
     origin = (0.64, 0.10)
     tool_height = 0.005
@@ -49,7 +62,6 @@ class Reach(Task):
             sim.create_box(name, half, self.frame.point(x, y, z), orientation=q, color=colour)
         sim.create_box("cube", (CUBE / 2,) * 3, self.frame.point(CUBE / 2, 0.0, CUBE / 2), mass=CUBE_MASS,
                        friction=FRICTION, orientation=q, color=(0.8, 0.2, 0.2, 1))
-        self._touched = False
 
     def start_action(self) -> None:
         self._start = np.array(self.sim.pose("cube")[0])
@@ -58,15 +70,6 @@ class Reach(Task):
         # the tip starts 2 cm outside the entrance and ends 3 cm past the cube's near face
         return -(CUBE_DEPTH + 0.02), 0.03, 0.1
 
-    def on_step(self) -> None:
-        if not self._touched and any(self.sim.in_contact("robot", n) for n in ("wall_left", "wall_right", "ceiling")):
-            self._touched = True
-
     def evaluate(self) -> dict:
-        start = getattr(self, "_start", None)
-        start = np.array(self.sim.pose("cube")[0]) if start is None else start
-        moved = self.along(np.array(self.sim.pose("cube")[0]) - start)
-        out = {"goal": moved >= SUCCESS_DISTANCE, "moved": moved}
-        if self._touched:
-            out["failure"] = "collision"
-        return out
+        moved = self.along(np.array(self.sim.pose("cube")[0]) - self._start)
+        return {"goal": moved >= SUCCESS_DISTANCE, "moved": moved}
