@@ -1,4 +1,5 @@
-"""Episode datasets: collect, read back, resume, SIGKILL safety, corrupt parts, bad input, export, Ray."""
+"""Episode datasets: collect, read back, every task's measurements, resume, SIGKILL safety, corrupt parts,
+bad input, format versions, export, Ray."""
 
 from __future__ import annotations
 
@@ -16,10 +17,14 @@ import numpy as np
 import pytest
 
 from keto.cli import main
-from keto.data import FIELDS, NUMERIC_FIELDS, STRING_FIELDS, open_dataset
-from keto.data.collect import CollectConfig, collect
-from keto.data.store import WALL_CLOCK_FIELDS, CorruptPart, read_part, record_to_row, tool_family, write_part
+from keto.data import FIELDS, FILL, NUMERIC_FIELDS, STRING_FIELDS, Schema, open_dataset
+from keto.data.collect import CollectConfig, ShardWriter, collect
+from keto.data.schema import WALL_CLOCK_FIELDS, record_to_row
+from keto.data.store import META_NAME, CorruptPart, new_meta, read_part, tool_family, write_part
+from keto.env import measurements
+from keto.errors import KetoError
 from keto.evaluation import EvalConfig, Runner
+from keto.tasks import TASKS, Measurement
 
 SEED = 10  # the fixture dataset's first seed
 
@@ -45,9 +50,11 @@ def replay(runner: Runner, seed: int) -> dict:
 
 
 def same(a: dict, b: dict) -> bool:
-    for name in FIELDS:
-        if name in WALL_CLOCK_FIELDS:
-            continue
+    """Every field (measurements included) equal, NaN equal to NaN, wall-clock fields aside."""
+    names = set(a) - {"family"}
+    if names != set(b) - {"family"}:
+        return False
+    for name in names - set(WALL_CLOCK_FIELDS):
         x, y = np.asarray(a[name]), np.asarray(b[name])
         if x.dtype.kind == "f" or y.dtype.kind == "f":
             if not np.array_equal(x, y, equal_nan=True):
@@ -81,7 +88,9 @@ def test_collect_reads_back_every_field(oracle_ds, oracle_runner):
     assert meta["keto_version"] and meta["policy_version"] == "1"
     assert len(glob.glob(str(oracle_ds / "shards" / "shard-*"))) == 2  # one shard per worker
     ep = ds[0]
-    assert set(FIELDS) <= set(ep)
+    assert ds.fields == FIELDS + tuple(m.name for m in measurements("hammer"))
+    assert set(ds.fields) <= set(ep) and {"peg_driven", "slip", "detail"} <= set(ds.measurements)
+    assert ep["peg_driven"] > 0 and isinstance(ep["detail"], str)
     assert ep["points"].dtype == np.float32 and ep["points"].shape == (1024, 3)
     assert ep["keypoints"].dtype == np.float64 and ep["keypoints"].shape == (3, 3)
     assert ep["grasp"].shape == (4,) and ep["final_pose"].shape == (3,) and ep["action"].shape == (7,)
@@ -104,6 +113,9 @@ def test_collect_reads_back_every_field(oracle_ds, oracle_runner):
     assert arrays["points"].shape == (4, 1024, 3)
     for name in STRING_FIELDS:
         assert arrays[name].dtype.kind == "U" and arrays[name].shape == (4,)
+    for m in measurements("hammer"):
+        assert arrays[m.name].shape == (4, *m.shape), m.name
+        assert arrays[m.name].dtype.kind == ("U" if m.dtype == "str" else np.dtype(m.dtype).kind), m.name
     assert arrays["seed"].tolist() == [10, 11, 12, 13]
     assert arrays["tool"].tolist() == [f"test/hammer/{i:04d}" for i in range(4)]
     info = ds.info()
@@ -125,6 +137,95 @@ def test_noop_keypoints_are_nan_and_family(tmp_path):
     assert np.isnan(ep["keypoints"]).all()
     assert ep["failure"] == "grasp_failed" and not ep["success"] and not ep["grasped"]
     assert ep["grasp"][3] == ep["action"][3]
+    assert np.isnan(ep["peg_driven"])  # the tool never acted: not measured, stored as the fill
+
+
+# ----------------------------------------------------------------------- measurements
+
+def _write_dataset(out: Path, task: str, rows: list[dict]) -> None:
+    """``rows`` as a dataset of ``task``, through the collector's own writer."""
+    out.mkdir()
+    (out / META_NAME).write_text(json.dumps(new_meta(task, policy="oracle", tools="test/hammer", layout="fixed")))
+    writer = ShardWriter(out / "shards" / "shard-000", 2, {"task": task, "policy": "oracle"}, Schema.for_task(task))
+    for row in rows:
+        writer.add(row)
+    writer.close()
+
+
+@pytest.mark.parametrize("task", list(TASKS))
+def test_every_measurement_of_every_task_survives_a_dataset(task, tmp_path):
+    record = Runner(EvalConfig(task=task, policy="oracle", tools="test/hammer", seed=5)).episode(0, keep_data=True)
+    declared = measurements(task)
+    # the tool acted, so the record holds everything the task declares, as plain JSON values
+    assert [m.name for m in declared if m.name not in record] == []
+    for m in declared:
+        assert json.loads(json.dumps(record[m.name])) == record[m.name], m.name
+        assert isinstance(record[m.name], list) == bool(m.shape), m.name
+    _write_dataset(tmp_path / "ds", task, [record_to_row(record, task)])
+    ds = open_dataset(tmp_path / "ds", verify="all")
+    assert ds.measurements == tuple(m.name for m in declared)
+    ep, arrays = ds[0], ds.arrays()
+    for m in declared:
+        stored = np.asarray(ep[m.name])
+        assert stored.shape == m.shape and arrays[m.name].shape == (1, *m.shape), m.name
+        if m.dtype == "str":
+            assert ep[m.name] == record[m.name] and arrays[m.name][0] == record[m.name], m.name
+        else:
+            assert stored.dtype == np.dtype(m.dtype), m.name
+            np.testing.assert_array_equal(stored, np.asarray(record[m.name], dtype=m.dtype), err_msg=m.name)
+            np.testing.assert_array_equal(arrays[m.name][0], stored, err_msg=m.name)
+    if task == "push":  # three cylinders: three numbers, each measured
+        assert ep["moved"].shape == (3,) and np.isfinite(ep["moved"]).all()
+
+
+def test_every_dtype_and_shape_round_trips_with_fills(tmp_path):
+    schema = Schema((Measurement("x", (2,)), Measurement("steps", (3,), "int64"), Measurement("flag", (), "bool"),
+                     Measurement("links", (2,), "str"), Measurement("note", (), "str"), Measurement("gone", (2, 2))))
+    base = {"seed": 0, "episode": 0, "points": np.zeros((5, 3)), "keypoints": np.zeros((3, 3)), "action": np.zeros(7),
+            "grasp_yaw": 0.0, "target": np.zeros(3), "receiver": np.zeros(3), "success": True, "grasped": True,
+            "tool": "t", "failure": None, "policy": "p", "policy_version": "1"}
+    full = {**base, "x": [0.1, np.nan], "steps": [1, 0, 7], "flag": True, "links": ["hand", "ünïcode"],
+            "note": "a b", "gone": [[1.0, 2.0], [3.0, 4.0]]}
+    empty = {**base, "seed": 1, "episode": 1}  # measured nothing
+    path = tmp_path / "part-000001.h5"
+    write_part(path, [schema.row(full, "t"), schema.row(empty, "t")], {"task": "t"}, schema)
+    columns, attrs = read_part(path, schema)
+    assert Schema.from_json(attrs["measurements"]) == schema
+    np.testing.assert_array_equal(columns["x"], [[0.1, np.nan], [np.nan, np.nan]])
+    assert columns["steps"].dtype == np.int64 and columns["steps"].tolist() == [[1, 0, 7], [FILL["int64"]] * 3]
+    assert columns["flag"].dtype == np.bool_ and columns["flag"].tolist() == [True, FILL["bool"]]
+    assert columns["links"].tolist() == [["hand", "ünïcode"], ["", ""]] and columns["note"].tolist() == ["a b", ""]
+    assert columns["gone"].shape == (2, 2, 2)
+    # a part of other measurements is refused, not misread
+    with pytest.raises(CorruptPart, match="measurements"):
+        read_part(path, Schema(schema.measurements[:-1]))
+    # what a task gets wrong fails loudly instead of storing wrong numbers
+    for bad in ({"steps": [1.5, 0, 0]}, {"x": [1.0, 2.0, 3.0]}, {"flag": 2}, {"x": "far"}):
+        with pytest.raises(ValueError, match="measurement"):
+            schema.row({**full, **bad}, "t")
+    with pytest.raises(ValueError, match="clashes"):
+        Schema((Measurement("success"),))
+
+
+def test_an_older_dataset_format_is_refused_by_version(tmp_path, capsys):
+    out = tmp_path / "ds"
+    noop(out, 1)
+    meta = json.loads((out / META_NAME).read_text())
+    (out / META_NAME).write_text(json.dumps({**meta, "format_version": 1}))
+    with pytest.raises(KetoError, match="format version 1; this keto reads version 2"):
+        open_dataset(out)
+    assert "format version 1" in _one_line_error(capsys, ["dataset", "info", str(out)])
+    assert "format version 1" in _one_line_error(capsys, ["collect", "--policy", "noop", "--episodes", "2",
+                                                          "--out", str(out)])
+
+
+def test_collect_refuses_to_add_to_a_dataset_measured_otherwise(tmp_path, capsys):
+    out = tmp_path / "ds"
+    noop(out, 1)
+    meta = json.loads((out / META_NAME).read_text())
+    (out / META_NAME).write_text(json.dumps({**meta, "measurements": meta["measurements"][:-1]}))
+    assert "measured as" in _one_line_error(capsys, ["collect", "--policy", "noop", "--episodes", "2", "--out", str(out)])
+    assert len(open_dataset(out)) == 0  # its part names all the measurements: skipped, never misread
 
 
 # ------------------------------------------------------------------------------- resume
@@ -158,9 +259,9 @@ def test_merged_parts_and_superseded_leftovers(tmp_path):
     rows = [record_to_row({**ds.episode(s), "grasp_yaw": ds.episode(s)["grasp"][3]}, "hammer") for s in (0, 1)]
     (out / "shards" / ds.scan.location[0][0]).unlink()  # the merged part of seeds 0 and 1, rebuilt below
     attrs = {"task": "hammer", "policy": "noop", "policy_version": "1", "tools": "test/hammer", "layout": "fixed"}
-    write_part(shard / "part-000090.h5", rows[:1], attrs)
-    write_part(shard / "part-000091.h5", rows[1:], attrs)
-    write_part(shard / "part-000092.h5", rows, dict(attrs, supersedes=["part-000090.h5", "part-000091.h5"]))
+    write_part(shard / "part-000090.h5", rows[:1], attrs, ds.schema)
+    write_part(shard / "part-000091.h5", rows[1:], attrs, ds.schema)
+    write_part(shard / "part-000092.h5", rows, dict(attrs, supersedes=["part-000090.h5", "part-000091.h5"]), ds.schema)
     (shard / "part-000093.h5.tmp").write_bytes(b"half a part")  # a write cut short
     ds = open_dataset(out, verify="all")
     assert ds.seeds.tolist() == [0, 1, 2, 3, 4] and not ds.scan.duplicates
@@ -338,7 +439,8 @@ def test_export_npz_round_trip(oracle_ds, tmp_path, capsys):
     arrays = ds.arrays()
     with np.load(target, allow_pickle=False) as z:
         assert z["seed"].tolist() == [10, 11, 12, 13]
-        for name in FIELDS:
+        assert set(ds.measurements) <= set(z.files)
+        for name in ds.fields:
             np.testing.assert_array_equal(z[name], arrays[name])
             assert z[name].dtype == arrays[name].dtype
         assert z["family"].tolist() == ["hammer"] * 4
@@ -352,8 +454,11 @@ def test_export_lerobot(oracle_ds, tmp_path, capsys):
     assert info["total_episodes"] == 4 and info["total_frames"] == 4 and info["codebase_version"] == "v2.1"
     assert info["features"]["observation.points"]["shape"] == [1024, 3]
     assert info["features"]["action"]["shape"] == [7]
+    assert info["features"]["measurement.peg_driven"] == {"dtype": "float32", "shape": [1], "names": None}
+    assert info["keto"]["measurements"] == open_dataset(oracle_ds).schema.to_json()
     episodes = [json.loads(line) for line in (target / "meta" / "episodes.jsonl").read_text().splitlines()]
     assert [e["episode_index"] for e in episodes] == [0, 1, 2, 3] and [e["seed"] for e in episodes] == [10, 11, 12, 13]
+    assert all(isinstance(e["measurements"]["detail"], str) for e in episodes)  # text measurements live here
     tasks = [json.loads(line) for line in (target / "meta" / "tasks.jsonl").read_text().splitlines()]
     assert tasks[0]["task_index"] == 0
     ext = info["keto"]["data_format"]
@@ -364,6 +469,7 @@ def test_export_lerobot(oracle_ds, tmp_path, capsys):
         with np.load(files[2]) as z:
             np.testing.assert_array_equal(z["observation.points"][0], ds[2]["points"])
             assert z["action"].shape == (1, 7) and z["episode_index"].tolist() == [2]
+            np.testing.assert_allclose(z["measurement.peg_driven"], [ds[2]["peg_driven"]], rtol=1e-6)
     else:
         pq = pytest.importorskip("pyarrow.parquet")
         table = pq.read_table(files[2]).to_pydict()

@@ -23,8 +23,6 @@ from keto.errors import KetoError
 from keto.policies.base import KeypointPolicy
 from keto.stats import wilson_interval
 
-MEASUREMENTS = ("peg_driven", "moved", "sideways", "slip", "detail")
-
 
 @dataclass(frozen=True)
 class EvalConfig:
@@ -38,8 +36,8 @@ class EvalConfig:
         seed: seed of episode 0; episode i uses ``seed + i``.
         workers: worker processes (1 runs in this process).
         layout: ``fixed`` or ``random``.
-        checkpoint: model folder for the ``keto`` policy (default: the shipped model of the task).
-        explore: probability that the ``keto`` policy tries a lower-ranked candidate.
+        checkpoint: what a learned policy loads (default: the task's shipped model, where one ships).
+        explore: probability that a learned policy tries a lower-ranked candidate.
     """
 
     task: str = "hammer"
@@ -53,13 +51,13 @@ class EvalConfig:
     explore: float = 0.0
 
     def validate(self) -> None:
-        from keto.policies import POLICIES
+        from keto.methods import get_method, method_names, methods
         from keto.tasks import LAYOUTS, TASKS
 
         if self.task not in TASKS:
             raise KetoError(f"unknown task {self.task!r} (expected one of {', '.join(TASKS)})")
-        if self.policy not in POLICIES:
-            raise KetoError(f"unknown policy {self.policy!r} (expected one of {', '.join(POLICIES)})")
+        if self.policy not in method_names():
+            raise KetoError(f"unknown policy {self.policy!r} (expected one of {', '.join(method_names())})")
         if self.layout not in LAYOUTS:
             raise KetoError(f"unknown layout {self.layout!r} (expected one of {', '.join(LAYOUTS)})")
         if self.episodes < 1:
@@ -70,8 +68,9 @@ class EvalConfig:
             raise KetoError(f"--seed must be non-negative, got {self.seed}")
         if not 0.0 <= self.explore <= 1.0:
             raise KetoError(f"--explore must be within [0, 1], got {self.explore}")
-        if self.checkpoint is not None and self.policy not in ("keto", "template", "end-to-end"):
-            raise KetoError(f"--checkpoint is for the keto, template and end-to-end policies, not {self.policy!r}")
+        if self.checkpoint is not None and not get_method(self.policy).trains:
+            learned = ", ".join(m.name for m in methods() if m.trains)
+            raise KetoError(f"--checkpoint is for the learned policies ({learned}), not {self.policy!r}")
 
 
 def policy_rng(seed: int) -> np.random.Generator:
@@ -83,10 +82,12 @@ class Runner:
     """An env and a policy, reused across episodes (the world is rebuilt at every reset)."""
 
     def __init__(self, config: EvalConfig) -> None:
-        from keto.env import KetoEnv
+        from keto.env import KetoEnv, measurements
         from keto.policies import make_policy
 
         self.config = config
+        #: what the records keep besides success, grasp and failure: everything the task declares
+        self.measurements = measurements(config.task)
         self.env = KetoEnv(config.task, config.tools, layout=config.layout)
         self.policy = make_policy(config.policy, config.task, config.checkpoint, config.explore)
         if self.policy.privileged and not all(t.labelled for t in self.env.tools):
@@ -120,9 +121,9 @@ class Runner:
         record: dict[str, Any] = {"episode": index, "seed": seed, "tool": info["tool"],
                                   "success": bool(outcome["success"]), "grasped": bool(outcome["grasped"]),
                                   "failure": outcome["failure"]}
-        for key in MEASUREMENTS:
-            if key in outcome:
-                record[key] = _plain(outcome[key])
+        for m in self.measurements:
+            if m.name in outcome:
+                record[m.name] = _plain(outcome[m.name])
         record["seconds"] = time.perf_counter() - start
         record["timings"] = {k: float(v) for k, v in env.sim.timings.items()}
         if keep_data:

@@ -103,6 +103,23 @@ class TrialData:
         return len(self.success)
 
 
+def load_trials(folders: list[Path]) -> TrialData:
+    """All labelled trials of the given ``keto collect`` dataset folders, as training data."""
+    from keto.data.store import open_dataset
+
+    fields = ("points", "keypoints", "success", "failure")
+    parts: dict[str, list[np.ndarray]] = {k: [] for k in fields}
+    for folder in folders:
+        arrays = open_dataset(folder).arrays(fields)
+        if len(arrays["points"]) == 0:
+            continue
+        for k in fields:
+            parts[k].append(arrays[k])
+    if not parts["points"]:
+        raise KetoError(f"no trials in {', '.join(map(str, folders))}")
+    return TrialData.from_arrays(*(np.concatenate(parts[k]) for k in fields))
+
+
 def _rotate(points: torch.Tensor, triples: torch.Tensor, angle: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     c, s = torch.cos(angle)[:, None], torch.sin(angle)[:, None]
 

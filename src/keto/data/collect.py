@@ -24,11 +24,28 @@ from pathlib import Path
 from typing import Any
 
 from keto import __version__
+from keto.data.schema import FILL, Schema
+from keto.data.store import (
+    LOCK_NAME,
+    META_NAME,
+    SHARDS_DIR,
+    DirLock,
+    fsync_dir,
+    meta_schema,
+    new_meta,
+    next_part_seq,
+    part_name,
+    read_meta,
+    repair,
+    scan,
+    shard_name,
+    warn,
+    write_index,
+    write_json_atomic,
+    write_part,
+)
 from keto.errors import KetoError
 from keto.evaluation import EvalConfig
-from keto.data.store import (FORMAT, FORMAT_VERSION, LOCK_NAME, META_NAME, SHARDS_DIR, DirLock, fsync_dir,
-                             next_part_seq, part_name, read_meta, record_to_row, repair, scan, shard_name, warn,
-                             write_index, write_json_atomic, write_part)
 
 BACKENDS = ("process", "ray")
 #: metadata that must match for a collection to add to an existing dataset
@@ -129,9 +146,9 @@ def _check_same(out: Path, meta: dict[str, Any], identity: dict[str, Any]) -> No
 class ShardWriter:
     """The one writer of one shard folder: each episode becomes a part at once; every
     ``part_size`` episodes the single-episode parts are merged into one part (which names them
-    in ``supersedes``) and deleted."""
+    in ``supersedes``) and deleted. Rows are :meth:`Schema.row` rows of ``schema``."""
 
-    def __init__(self, shard_dir: Path, part_size: int, attrs: dict[str, Any]) -> None:
+    def __init__(self, shard_dir: Path, part_size: int, attrs: dict[str, Any], schema: Schema) -> None:
         self.dir = Path(shard_dir)
         self.dir.mkdir(parents=True, exist_ok=True)
         fsync_dir(self.dir.parent)
@@ -139,6 +156,7 @@ class ShardWriter:
         self.lock.acquire()
         self.part_size = part_size
         self.attrs = dict(attrs, shard=self.dir.name)
+        self.schema = schema
         self.seq = next_part_seq(self.dir)
         self.pending: list[tuple[str, dict[str, Any]]] = []
 
@@ -149,7 +167,7 @@ class ShardWriter:
 
     def add(self, row: dict[str, Any]) -> None:
         name = self._next_name()
-        write_part(self.dir / name, [row], self.attrs)
+        write_part(self.dir / name, [row], self.attrs, self.schema)
         self.pending.append((name, row))
         if len(self.pending) >= self.part_size:
             self.merge()
@@ -158,7 +176,7 @@ class ShardWriter:
         if len(self.pending) >= 2:
             names = [name for name, _ in self.pending]
             write_part(self.dir / self._next_name(), [row for _, row in self.pending],
-                       dict(self.attrs, supersedes=names))
+                       dict(self.attrs, supersedes=names), self.schema)
             for name in names:
                 try:
                     (self.dir / name).unlink()
@@ -195,6 +213,7 @@ def _worker_main(worker: int, eval_config, origin: int, shard_dir: str, part_siz
         from keto.evaluation import Runner
 
         runner = Runner(eval_config)  # eval_config.seed is the dataset's origin seed
+        schema = Schema.for_task(eval_config.task)
         attrs = {"task": eval_config.task, "policy": eval_config.policy, "policy_version": str(runner.policy.version),
                  "tools": eval_config.tools, "layout": eval_config.layout, "origin_seed": origin}
         results.put(("ready", worker))
@@ -203,9 +222,9 @@ def _worker_main(worker: int, eval_config, origin: int, shard_dir: str, part_siz
             if seed is None or os.getppid() != parent:
                 break
             if writer is None:  # only once the collector holds the dataset's lock and has read it
-                writer = ShardWriter(Path(shard_dir), part_size, attrs)
+                writer = ShardWriter(Path(shard_dir), part_size, attrs, schema)
             record = runner.episode(seed - origin, keep_data=True)
-            writer.add(record_to_row(record, eval_config.task))
+            writer.add(schema.row(record, eval_config.task))
             results.put(("done", worker, seed, record["success"], record["grasped"], record["failure"]))
         if writer is not None:
             writer.close()
@@ -301,6 +320,7 @@ class _EpisodeActor:
         os.environ.setdefault("OMP_NUM_THREADS", "1")
         self.origin = origin
         self.task = eval_config.task
+        self.schema = Schema.for_task(self.task)
         self.error: str | None = None
         try:
             from keto.evaluation import Runner
@@ -314,7 +334,7 @@ class _EpisodeActor:
             return ("error", self.error)
         try:
             record = self.runner.episode(seed - self.origin, keep_data=True)
-            return ("done", record_to_row(record, self.task), record["failure"])
+            return ("done", self.schema.row(record, self.task), record["failure"])
         except KetoError as err:
             return ("error", str(err))
 
@@ -365,7 +385,8 @@ def _ray_backend(cfg: CollectConfig, origin: int, missing: list[int], attrs: dic
         actors = [actor_cls.remote(eval_config, origin) for _ in range(workers)]
         # the driver is the only writer: one shard per actor, same format as the process workers
         shards = Path(cfg.out) / SHARDS_DIR
-        writers = [ShardWriter(shards / shard_name(w), cfg.part_size, attrs) for w in range(workers)]
+        schema = Schema.for_task(cfg.task)
+        writers = [ShardWriter(shards / shard_name(w), cfg.part_size, attrs, schema) for w in range(workers)]
         todo = deque(missing)
         inflight: dict[Any, tuple[int, int]] = {}
         try:
@@ -413,8 +434,13 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
     _check_config(cfg)
     exists = _check_out(out)
     meta = read_meta(out) if exists else None
+    schema = Schema.for_task(cfg.task)
     if meta is not None:  # what can be compared before the tools are loaded, so a mismatch fails at once
         _check_same(out, meta, {k: getattr(cfg, k) for k in ("task", "policy", "tools", "layout")})
+        stored = meta_schema(meta, out / META_NAME)
+        if stored != schema:
+            raise KetoError(f"{out} holds episodes measured as {stored.describe()}; this keto's {cfg.task} task "
+                            f"measures {schema.describe()} (use another --out)")
     if cfg.backend == "ray":
         _import_ray()
         _check_ray_address(cfg.address)
@@ -431,12 +457,11 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
             raise KetoError(f"--out {out}: cannot create it ({err.strerror or err})") from None
         with DirLock(out, "keto collect"):
             if meta is None:
-                meta = {"format": FORMAT, "format_version": FORMAT_VERSION, **identity, "origin_seed": origin,
-                        "keto_version": __version__, "created": time.time(),
-                        "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()},
-                        "fields": _field_doc()}
+                meta = new_meta(**identity, origin_seed=origin, keto_version=__version__, created=time.time(),
+                                config={k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()},
+                                fields=_field_doc(schema))
                 write_json_atomic(out / META_NAME, meta)
-            before = scan(out, verify="all")
+            before = scan(out, schema, verify="all")
             repair(before)
             write_index(before)
             wanted = range(cfg.seed, cfg.seed + cfg.episodes)
@@ -468,7 +493,7 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
             finally:
                 bar.close()
                 wall = time.perf_counter() - start
-                after = scan(out, verify="changed")
+                after = scan(out, schema, verify="changed")
                 write_index(after)
     finally:
         if pool is not None:
@@ -488,7 +513,8 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
         "collected": stats["collected"], "missing": cfg.episodes - held,
         "new_successes": stats["successes"], "new_grasped": stats["grasped"],
         "wall_seconds": wall, "episodes_per_second": stats["collected"] / wall if wall > 0 and stats["collected"] else 0.0,
-        "steady_episodes_per_second": steady, "dataset_episodes": len(after.location), "shards": len(after.shards), "parts": len(after.parts),
+        "steady_episodes_per_second": steady, "dataset_episodes": len(after.location), "shards": len(after.shards),
+        "parts": len(after.parts),
     }
     return info
 
@@ -510,7 +536,7 @@ def one_line(info: dict[str, Any]) -> str:
     return text
 
 
-def _field_doc() -> dict[str, str]:
+def _field_doc(schema: Schema) -> dict[str, str]:
     return {
         "seed": "int64, the env seed; identifies the episode",
         "episode": "int64, seed - origin_seed; the tool is tool_names[episode mod len(tool_names)]",
@@ -521,10 +547,11 @@ def _field_doc() -> dict[str, str]:
         "action": "float64 (7,), grasp x, y, z, yaw, x_T, y_T, theta_T",
         "target": "float32 (3,), the task's target point", "receiver": "float32 (3,), the receiver point",
         "success": "bool", "grasped": "bool",
-        "peg_driven, moved, sideways, slip": "float64, the task's measurements (NaN when not measured)",
         "seconds": "float64, wall-clock time of the episode (varies between runs)",
-        "tool": "str, tool name", "failure": "str, failure reason ('' for none)", "detail": "str",
+        "tool": "str, tool name", "failure": "str, failure reason ('' for none)",
         "task": "str", "policy": "str", "policy_version": "str",
+        **{m.name: f"{m.dtype}{' ' + str(m.shape) if m.shape else ''}, measured by the episode "
+                   f"({FILL[m.dtype]!r} when not measured)" for m in schema.measurements},
     }
 
 

@@ -4,9 +4,11 @@ The LeRobot layout follows LeRobotDataset v2.1 (``meta/info.json``, ``meta/episo
 ``meta/tasks.jsonl``, ``meta/episodes_stats.jsonl``, ``data/chunk-000/episode_000000.parquet``).
 A keto episode is a single decision, so each LeRobot episode has exactly one frame (``fps`` 1,
 ``timestamp`` 0): the observation (point cloud, target and receiver points), the action (grasp
-x, y, z, yaw and final pose x_T, y_T, theta_T), the keypoints and the outcome (``next.success``,
-``next.reward`` = success, ``next.done`` = true). Floats are float32, as LeRobot expects; the
-``npz`` export keeps keto's own dtypes.
+x, y, z, yaw and final pose x_T, y_T, theta_T), the keypoints, the outcome (``next.success``,
+``next.reward`` = success, ``next.done`` = true) and every numeric measurement of the task as
+``measurement.<name>`` (its declared shape; scalars as ``[1]``). Text measurements (``detail``...)
+go to ``meta/episodes.jsonl`` under ``measurements``. Floats are float32, as LeRobot expects; the
+``npz`` export keeps keto's own dtypes and holds every field of the dataset, measurements included.
 
 Parquet needs ``pyarrow``, which keto does not depend on. Without it the per-episode tables are
 written as ``.npz`` files (same column names, one row) in the same folder structure, and
@@ -26,13 +28,16 @@ from typing import Any
 import numpy as np
 
 from keto import __version__
-from keto.errors import KetoError
+from keto.data.schema import Schema
 from keto.data.store import Dataset, fsync_dir
+from keto.errors import KetoError
 
 EXPORT_FORMATS = ("npz", "lerobot")
 LEROBOT_VERSION = "v2.1"
 CHUNKS_SIZE = 1000
 ACTION_NAMES = ["grasp_x", "grasp_y", "grasp_z", "grasp_yaw", "x_T", "y_T", "theta_T"]
+#: the LeRobot feature dtype of a measurement of each declared dtype (text goes to episodes.jsonl)
+LEROBOT_DTYPES = {"float64": "float32", "int64": "int64", "bool": "bool"}
 
 
 def export_npz(ds: Dataset, out: Path) -> Path:
@@ -85,7 +90,7 @@ def _task_text(task: str) -> str:
         return task
 
 
-def _features(points: int) -> dict[str, dict[str, Any]]:
+def _features(points: int, schema: Schema) -> dict[str, dict[str, Any]]:
     def f(dtype: str, shape: list[int], names: Any = None) -> dict[str, Any]:
         return {"dtype": dtype, "shape": shape, "names": names}
 
@@ -105,10 +110,12 @@ def _features(points: int) -> dict[str, dict[str, Any]]:
         "episode_index": f("int64", [1]),
         "index": f("int64", [1]),
         "task_index": f("int64", [1]),
+        **{f"measurement.{m.name}": f(LEROBOT_DTYPES[m.dtype], list(m.shape) or [1])
+           for m in schema.measurements if m.dtype in LEROBOT_DTYPES},
     }
 
 
-def _frame(a: dict[str, np.ndarray], i: int) -> dict[str, np.ndarray]:
+def _frame(a: dict[str, np.ndarray], i: int, schema: Schema) -> dict[str, np.ndarray]:
     """Episode ``i`` as a one-frame table: column -> array with a leading frame axis of 1."""
     success = bool(a["success"][i])
     return {
@@ -127,6 +134,8 @@ def _frame(a: dict[str, np.ndarray], i: int) -> dict[str, np.ndarray]:
         "episode_index": np.array([i], dtype=np.int64),
         "index": np.array([i], dtype=np.int64),
         "task_index": np.array([0], dtype=np.int64),
+        **{f"measurement.{m.name}": np.asarray(a[m.name][i], dtype=LEROBOT_DTYPES[m.dtype]).reshape((1, *m.shape))
+           for m in schema.measurements if m.dtype in LEROBOT_DTYPES},
     }
 
 
@@ -200,7 +209,7 @@ def export_lerobot(ds: Dataset, out: Path, parquet: bool | None = None) -> Path:
             chunk = i // CHUNKS_SIZE
             folder = tmp / "data" / f"chunk-{chunk:03d}"
             folder.mkdir(parents=True, exist_ok=True)
-            frame = _frame(a, i)
+            frame = _frame(a, i, ds.schema)
             path = folder / f"episode_{i:06d}.{ext}"
             if parquet:
                 _write_parquet(path, frame)
@@ -209,7 +218,9 @@ def export_lerobot(ds: Dataset, out: Path, parquet: bool | None = None) -> Path:
             episodes.append({"episode_index": i, "tasks": [task_text], "length": 1, "seed": int(a["seed"][i]),
                              "tool": str(a["tool"][i]), "tool_family": _family(str(a["tool"][i])),
                              "success": bool(a["success"][i]), "grasped": bool(a["grasped"][i]),
-                             "failure": str(a["failure"][i])})
+                             "failure": str(a["failure"][i]),
+                             "measurements": {m.name: a[m.name][i].tolist() for m in ds.schema.measurements
+                                              if m.dtype not in LEROBOT_DTYPES}})
             stats.append({"episode_index": i, "stats": _stats(frame)})
         info = {
             "codebase_version": LEROBOT_VERSION,
@@ -224,10 +235,11 @@ def export_lerobot(ds: Dataset, out: Path, parquet: bool | None = None) -> Path:
             "splits": {"train": f"0:{n}"},
             "data_path": "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}." + ext,
             "video_path": None,
-            "features": _features(int(a["points"].shape[1])),
+            "features": _features(int(a["points"].shape[1]), ds.schema),
             "keto": {"data_format": ext, "keto_version": __version__, "source": str(ds.root),
                      "task": task, "policy": ds.meta["policy"], "policy_version": ds.meta.get("policy_version"),
                      "tools": ds.meta["tools"], "layout": ds.meta.get("layout"),
+                     "measurements": ds.schema.to_json(),
                      "note": "one frame per episode (a single grasp + final-pose decision); "
                              + ("" if parquet else "tables are .npz (pyarrow not installed), one row each; ")
                              + "action = grasp x, y, z, yaw, x_T, y_T, theta_T; "

@@ -2,7 +2,8 @@
 
 Layout of a dataset folder ``DIR``::
 
-    DIR/dataset.json                     what was collected (task, policy, tools, config, keto version)
+    DIR/dataset.json                     what was collected (task and the columns its measurements
+                                         need, policy, tools, config, keto version)
     DIR/index.json                       seed -> shard/part/row, a cache rebuilt from the parts at will
     DIR/.lock                            held (flock) by the one collector writing DIR
     DIR/shards/shard-000/part-000001.h5  one episode, or a merged batch of episodes
@@ -43,11 +44,14 @@ from typing import Any
 import numpy as np
 
 from keto import __version__
+from keto.data.schema import Schema, stack_strings
 from keto.errors import KetoError
 from keto.formats import check_format
 
 FORMAT = "keto-dataset"
-FORMAT_VERSION = 1
+#: 2: a task's measurements are columns of their declared dtype and shape, listed in dataset.json
+#: and in every part (version 1 stored four fixed scalars, so push's three ``moved`` numbers were NaN)
+FORMAT_VERSION = 2
 PART_FORMAT = "keto-episodes"
 INDEX_FORMAT = "keto-index"
 META_NAME = "dataset.json"
@@ -57,32 +61,6 @@ SHARDS_DIR = "shards"
 SHARD_PATTERN = re.compile(r"^shard-(\d{3,})$")
 PART_PATTERN = re.compile(r"^part-(\d{6,})\.h5$")
 SEQ_PATTERN = re.compile(r"^part-(\d{6,})\.h5")  # also matches *.tmp and *.corrupt names
-MEASUREMENTS = ("peg_driven", "moved", "sideways", "slip")
-
-#: numeric fields: name -> (dtype, shape of one episode's value; None = taken from the data)
-NUMERIC_FIELDS: dict[str, tuple[type, tuple[int | None, ...]]] = {
-    "seed": (np.int64, ()),
-    "episode": (np.int64, ()),
-    "points": (np.float32, (None, 3)),
-    "keypoints": (np.float64, (3, 3)),
-    "grasp": (np.float64, (4,)),
-    "final_pose": (np.float64, (3,)),
-    "action": (np.float64, (7,)),
-    "target": (np.float32, (3,)),
-    "receiver": (np.float32, (3,)),
-    "success": (np.bool_, ()),
-    "grasped": (np.bool_, ()),
-    "peg_driven": (np.float64, ()),
-    "moved": (np.float64, ()),
-    "sideways": (np.float64, ()),
-    "slip": (np.float64, ()),
-    "seconds": (np.float64, ()),
-}
-#: text fields, stored as UTF-8 fixed-length bytes (so they can be checksummed too)
-STRING_FIELDS = ("tool", "failure", "detail", "task", "policy", "policy_version")
-FIELDS = tuple(NUMERIC_FIELDS) + STRING_FIELDS
-#: fields that vary from run to run (wall-clock), so never compared between runs
-WALL_CLOCK_FIELDS = ("seconds",)
 
 _COMPRESSION = {"compression": "gzip", "compression_opts": 4, "shuffle": True, "fletcher32": True}
 
@@ -90,39 +68,6 @@ _COMPRESSION = {"compression": "gzip", "compression_opts": 4, "shuffle": True, "
 def warn(message: str) -> None:
     """One warning line on stderr."""
     print(f"keto: warning: {message}", file=sys.stderr, flush=True)
-
-
-# ------------------------------------------------------------------------------------- records
-
-def record_to_row(record: dict[str, Any], task: str) -> dict[str, Any]:
-    """One part row from a :meth:`keto.evaluation.Runner.episode` record made with ``keep_data``."""
-    action = np.asarray(record["action"], dtype=np.float64).reshape(7)
-    row: dict[str, Any] = {
-        "seed": int(record["seed"]),
-        "episode": int(record["episode"]),
-        "points": np.asarray(record["points"], dtype=np.float32),
-        "keypoints": np.asarray(record["keypoints"], dtype=np.float64).reshape(3, 3),
-        "grasp": np.array([action[0], action[1], action[2], float(record["grasp_yaw"])], dtype=np.float64),
-        "final_pose": action[4:7].copy(),
-        "action": action,
-        "target": np.asarray(record["target"], dtype=np.float32).reshape(3),
-        "receiver": np.asarray(record["receiver"], dtype=np.float32).reshape(3),
-        "success": bool(record["success"]),
-        "grasped": bool(record["grasped"]),
-        "seconds": float(record.get("seconds", np.nan)),
-        "tool": str(record["tool"]),
-        "failure": "" if record.get("failure") is None else str(record["failure"]),
-        "detail": "" if record.get("detail") is None else str(record["detail"]),
-        "task": task,
-        "policy": str(record["policy"]),
-        "policy_version": str(record["policy_version"]),
-    }
-    for key in MEASUREMENTS:
-        value = record.get(key)
-        row[key] = float(value) if isinstance(value, (int, float, np.floating, np.integer)) else np.nan
-    if row["points"].ndim != 2 or row["points"].shape[1] != 3:
-        raise ValueError(f"points must be (N, 3), got {row['points'].shape}")
-    return row
 
 
 def tool_family(name: str) -> str:
@@ -150,8 +95,9 @@ def fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
-def write_part(path: Path, rows: Sequence[dict[str, Any]], attrs: dict[str, Any]) -> None:
-    """Write ``rows`` as one part at ``path``, atomically (temporary name, fsync, rename)."""
+def write_part(path: Path, rows: Sequence[dict[str, Any]], attrs: dict[str, Any], schema: Schema) -> None:
+    """Write ``rows`` (made by :meth:`Schema.row`) as one part at ``path``, atomically
+    (temporary name, fsync, rename). The part names its measurements in its attributes."""
     import h5py
 
     if not rows:
@@ -161,20 +107,20 @@ def write_part(path: Path, rows: Sequence[dict[str, Any]], attrs: dict[str, Any]
     n = len(rows)
     try:
         with h5py.File(tmp, "w", libver="v110") as f:
-            for name, (dtype, _) in NUMERIC_FIELDS.items():
+            for name, (dtype, _) in schema.numeric.items():
                 data = np.stack([np.asarray(r[name], dtype=dtype) for r in rows])
                 chunks = (1,) + data.shape[1:] if name == "points" else (n,) + data.shape[1:]
                 f.create_dataset(name, data=data, chunks=chunks, **_COMPRESSION)
-            for name in STRING_FIELDS:
-                encoded = [str(r[name]).encode("utf-8") for r in rows]
-                width = max(1, max(len(e) for e in encoded))
-                f.create_dataset(name, data=np.array(encoded, dtype=f"S{width}"), chunks=(n,), **_COMPRESSION)
+            for name in schema.strings:
+                data = stack_strings([r[name] for r in rows])
+                f.create_dataset(name, data=data, chunks=data.shape, **_COMPRESSION)
             f.attrs["format"] = PART_FORMAT
             f.attrs["format_version"] = FORMAT_VERSION
             f.attrs["keto_version"] = __version__
             f.attrs["created"] = time.time()
             for key, value in attrs.items():
                 f.attrs[key] = json.dumps(value) if isinstance(value, (list, dict)) else value
+            f.attrs["measurements"] = json.dumps(schema.to_json())
             f.flush()
         fd = os.open(tmp, os.O_RDONLY)
         try:
@@ -195,47 +141,58 @@ class CorruptPart(Exception):
     """A part that cannot be read completely and consistently."""
 
 
-def read_part(path: Path, fields: Iterable[str] | None = None,
+def read_part(path: Path, schema: Schema | None = None, fields: Iterable[str] | None = None,
               check: bool = True) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """The columns (strings decoded to ``str`` arrays) and attributes of one part.
 
-    Every dataset is checked: present, one row per episode, the documented shape and dtype, and
-    its checksums (by reading it). Any problem raises :class:`CorruptPart` with the reason.
-    ``fields`` limits what is returned; with ``check`` the other numeric fields are read too, to
-    check their checksums (structure and shapes are always checked).
+    The part's own attributes name its measurements; given ``schema`` (its dataset's), a part
+    with other measurements is refused. Every dataset is checked: present, one row per episode,
+    the documented shape and dtype, and its checksums (by reading it). Any problem raises
+    :class:`CorruptPart` with the reason. ``fields`` limits what is returned; with ``check`` the
+    other numeric fields are read too, to check their checksums (structure and shapes are always
+    checked).
     """
     import h5py
 
-    wanted = FIELDS if fields is None else tuple(fields)
     try:
         with h5py.File(path, "r") as f:
             attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f.attrs.items()}
             if attrs.get("format") != PART_FORMAT:
                 raise CorruptPart(f"not a keto part (format {attrs.get('format')!r})")
-            missing = [name for name in FIELDS if name not in f]
+            if attrs.get("format_version") != FORMAT_VERSION:
+                raise CorruptPart(f"part format version {attrs.get('format_version')!r}, expected {FORMAT_VERSION}")
+            try:
+                own = Schema.from_json(json.loads(attrs["measurements"]))
+            except (KeyError, TypeError, ValueError) as err:
+                raise CorruptPart(f"unreadable measurements attribute ({err})") from None
+            if schema is not None and own != schema:
+                raise CorruptPart(f"it holds the measurements {own.describe()}, its dataset {schema.describe()}")
+            attrs["measurements"] = own.to_json()
+            wanted = own.fields if fields is None else tuple(fields)
+            missing = [name for name in own.fields if name not in f]
             if missing:
                 raise CorruptPart(f"missing datasets {', '.join(missing)}")
             n = f["seed"].shape[0] if f["seed"].ndim == 1 else -1
             if n < 1:
                 raise CorruptPart("no episodes")
             columns: dict[str, np.ndarray] = {}
-            for name in FIELDS:
+            for name in own.fields:
                 ds = f[name]
                 if ds.shape[:1] != (n,):
                     raise CorruptPart(f"{name} has {ds.shape[:1]} rows, expected {n}")
-                if name in NUMERIC_FIELDS:
-                    dtype, shape = NUMERIC_FIELDS[name]
-                    if ds.dtype != np.dtype(dtype) or len(ds.shape) != 1 + len(shape) or any(
-                            want is not None and got != want for want, got in zip(shape, ds.shape[1:])):
-                        raise CorruptPart(f"{name} is {ds.dtype}{list(ds.shape)}, expected {np.dtype(dtype)}")
-                elif ds.dtype.kind != "S" or ds.ndim != 1:
+                if name in own.numeric:
+                    dtype, shape = own.numeric[name]
+                    if ds.dtype != dtype or len(ds.shape) != 1 + len(shape) or any(
+                            want is not None and got != want for want, got in zip(shape, ds.shape[1:], strict=True)):
+                        raise CorruptPart(f"{name} is {ds.dtype}{list(ds.shape)}, expected {dtype}{list(shape)}")
+                elif ds.dtype.kind != "S" or ds.shape[1:] != own.strings[name]:
                     raise CorruptPart(f"{name} is {ds.dtype}{list(ds.shape)}, expected strings")
                 if fields is None or name in wanted:
                     data = ds[()]
-                    if name in STRING_FIELDS:
-                        data = np.array([b.decode("utf-8") for b in data], dtype=str)
+                    if name in own.strings:
+                        data = np.char.decode(data, "utf-8")
                     columns[name] = data
-                elif check and name in NUMERIC_FIELDS:
+                elif check and name in own.numeric:
                     ds[()]  # reading checks the chunks' checksums
             seeds = columns.get("seed")
             if seeds is None:
@@ -296,6 +253,7 @@ class Scan:
     """What a dataset folder holds, from its parts."""
 
     root: Path
+    schema: Schema  # the dataset's columns, which every live part has
     parts: list[PartInfo] = field(default_factory=list)  # live parts, sorted
     location: dict[int, tuple[str, int]] = field(default_factory=dict)  # seed -> (part rel, row)
     corrupt: list[tuple[str, str]] = field(default_factory=list)  # (part rel, reason)
@@ -316,16 +274,16 @@ def _list_shards(root: Path) -> list[Path]:
     return sorted(p for p in base.iterdir() if p.is_dir() and SHARD_PATTERN.match(p.name))
 
 
-def scan(root: Path, verify: str = "all", report: Callable[[str], None] | None = warn) -> Scan:
-    """Read every part of the dataset in ``root``.
+def scan(root: Path, schema: Schema, verify: str = "all", report: Callable[[str], None] | None = warn) -> Scan:
+    """Read every part of the dataset in ``root``, whose columns are ``schema``.
 
     ``verify="all"`` reads every part in full (checking every checksum); ``"changed"`` trusts
     the index for parts whose size and modification time are unchanged. Corrupt parts are
-    reported through ``report`` and skipped.
+    reported through ``report`` and skipped; so is a part of other measurements than ``schema``.
     """
     root = Path(root)
-    cached = _read_index(root) if verify == "changed" else {}
-    result = Scan(root=root)
+    cached = _read_index(root, schema) if verify == "changed" else {}
+    result = Scan(root=root, schema=schema)
     valid: list[PartInfo] = []
     bad: dict[str, str] = {}
     for shard_dir in _list_shards(root):
@@ -351,7 +309,7 @@ def scan(root: Path, verify: str = "all", report: Callable[[str], None] | None =
                                       list(hit.get("supersedes", [])), st.st_size, st.st_mtime_ns))
                 continue
             try:
-                columns, attrs = read_part(path, fields=("seed",))
+                columns, attrs = read_part(path, schema, fields=("seed",))
             except CorruptPart as err:
                 if path.exists():  # else a running collector's merge just deleted it: not corrupt
                     bad[rel] = str(err)
@@ -411,13 +369,14 @@ def repair(scan_result: Scan, report: Callable[[str], None] | None = warn) -> No
 
 # -------------------------------------------------------------------------------------- index
 
-def _read_index(root: Path) -> dict[str, dict[str, Any]]:
+def _read_index(root: Path, schema: Schema) -> dict[str, dict[str, Any]]:
     try:
         doc = json.loads((root / INDEX_NAME).read_text())
     except (OSError, ValueError):
         return {}
-    if not isinstance(doc, dict) or doc.get("format") != INDEX_FORMAT or not isinstance(doc.get("parts"), dict):
-        return {}
+    if not isinstance(doc, dict) or doc.get("format") != INDEX_FORMAT or doc.get("format_version") != FORMAT_VERSION \
+            or doc.get("measurements") != schema.to_json() or not isinstance(doc.get("parts"), dict):
+        return {}  # the index only vouches for parts checked against these columns
     return doc["parts"]
 
 
@@ -427,7 +386,7 @@ def write_index(scan_result: Scan) -> None:
     It is only a cache: :func:`scan` rebuilds it from the parts whenever they differ from it."""
     doc = {
         "format": INDEX_FORMAT, "format_version": FORMAT_VERSION, "keto_version": __version__,
-        "episodes": len(scan_result.location),
+        "measurements": scan_result.schema.to_json(), "episodes": len(scan_result.location),
         "parts": {p.rel: {"size": p.size, "mtime_ns": p.mtime_ns, "n": p.n, "seeds": p.seeds,
                           "supersedes": p.supersedes} for p in scan_result.parts},
         "seeds": {str(seed): [rel.split("/")[0], rel.split("/")[1], row]
@@ -450,7 +409,7 @@ def write_json_atomic(path: Path, doc: Any) -> None:
 # ------------------------------------------------------------------------------------ metadata
 
 def read_meta(root: Path) -> dict[str, Any]:
-    """``dataset.json``; KetoError if the folder is not a keto dataset."""
+    """``dataset.json``; KetoError if the folder is not a keto dataset of this keto's format."""
     path = Path(root) / META_NAME
     if not path.is_file():
         raise KetoError(f"{root} is not a keto dataset (no {META_NAME})")
@@ -458,7 +417,25 @@ def read_meta(root: Path) -> dict[str, Any]:
         meta = json.loads(path.read_text())
     except (OSError, ValueError) as err:
         raise KetoError(f"{path} is unreadable: {err}") from None
-    return check_format(meta, FORMAT, FORMAT_VERSION, str(path), "keto dataset description")
+    check_format(meta, FORMAT, FORMAT_VERSION, str(path), "keto dataset description")
+    meta_schema(meta, path)
+    return meta
+
+
+def meta_schema(meta: dict[str, Any], where: str | os.PathLike[str] = META_NAME) -> Schema:
+    """The columns a dataset's ``dataset.json`` declares (written from its task's measurements
+    when the dataset was created, so a dataset stays readable when a task's declaration changes)."""
+    try:
+        return Schema.from_json(meta.get("measurements"))
+    except ValueError as err:
+        raise KetoError(f"{where}: unreadable measurements ({err})") from None
+
+
+def new_meta(task: str, **identity: Any) -> dict[str, Any]:
+    """The ``dataset.json`` of a new dataset of ``task``: format, task, the task's measurements
+    (see :meth:`Schema.for_task`) and ``identity`` (policy, tools, ...)."""
+    return {"format": FORMAT, "format_version": FORMAT_VERSION, "task": task,
+            "measurements": Schema.for_task(task).to_json(), **identity}
 
 
 class DirLock:
@@ -514,7 +491,8 @@ class Dataset:
         if not self.root.is_dir():
             raise KetoError(f"{self.root} is not a folder")
         self.meta = read_meta(self.root)
-        self.scan = scan(self.root, verify=verify, report=report)
+        self.schema = meta_schema(self.meta, self.root / META_NAME)
+        self.scan = scan(self.root, self.schema, verify=verify, report=report)
         self.seeds = self.scan.seeds()
         self._load = lru_cache(maxsize=16)(self._load_part)
 
@@ -528,9 +506,19 @@ class Dataset:
     def corrupt(self) -> list[tuple[str, str]]:
         return list(self.scan.corrupt)
 
+    @property
+    def fields(self) -> tuple[str, ...]:
+        """Every field an episode of this dataset holds: the fixed ones, then its task's measurements."""
+        return self.schema.fields
+
+    @property
+    def measurements(self) -> tuple[str, ...]:
+        """The names of the task's measurements stored here (see :mod:`keto.data.schema`)."""
+        return self.schema.names()
+
     def _load_part(self, rel: str) -> dict[str, np.ndarray]:
         try:
-            columns, _ = read_part(self.root / SHARDS_DIR / rel)
+            columns, _ = read_part(self.root / SHARDS_DIR / rel, self.schema)
         except CorruptPart as err:
             raise KetoError(f"corrupt part {self.root / SHARDS_DIR / rel}: {err}") from None
         return columns
@@ -544,17 +532,16 @@ class Dataset:
         return self.episode(int(self.seeds[i]))
 
     def episode(self, seed: int) -> dict[str, Any]:
-        """The episode with this seed: arrays for array fields, Python scalars for the rest."""
+        """The episode with this seed (every field of :attr:`fields`, and ``family``): arrays for
+        array fields, Python scalars for the rest."""
         if seed not in self.scan.location:
             raise KeyError(f"no episode with seed {seed} in {self.root}")
         rel, row = self.scan.location[seed]
         columns = self._load(rel)
         out: dict[str, Any] = {}
-        for name in FIELDS:
+        for name in self.fields:
             value = columns[name][row]
-            if name in STRING_FIELDS:
-                out[name] = str(value)
-            elif np.ndim(value) == 0:
+            if np.ndim(value) == 0:
                 out[name] = value.item()
             else:
                 out[name] = np.array(value)
@@ -562,12 +549,13 @@ class Dataset:
         return out
 
     def arrays(self, fields: Iterable[str] | None = None) -> dict[str, np.ndarray]:
-        """Every episode's fields stacked along a first axis, sorted by seed (strings as ``str``
-        arrays), plus ``family`` when ``tool`` is included."""
-        wanted = FIELDS if fields is None else tuple(fields)
-        unknown = [f for f in wanted if f not in FIELDS and f != "family"]
+        """Every episode's fields (default: all of :attr:`fields`, measurements included) stacked
+        along a first axis, sorted by seed (strings as ``str`` arrays); ``family`` (from ``tool``)
+        when asked for."""
+        wanted = self.fields if fields is None else tuple(fields)
+        unknown = [f for f in wanted if f not in self.fields and f != "family"]
         if unknown:
-            raise KetoError(f"unknown fields {', '.join(unknown)} (fields: {', '.join(FIELDS)})")
+            raise KetoError(f"unknown fields {', '.join(unknown)} (fields: {', '.join(self.fields)})")
         read = tuple(dict.fromkeys(["seed"] + [f for f in wanted if f != "family"] +
                                    (["tool"] if "family" in wanted else [])))
         pieces: dict[str, list[np.ndarray]] = {name: [] for name in read}
@@ -578,15 +566,17 @@ class Dataset:
                 continue
             path = self.root / SHARDS_DIR / info.rel
             try:
-                columns = read_part(path, fields=read, check=False)[0] if fields is not None else self._load(info.rel)
+                columns = (read_part(path, self.schema, fields=read, check=False)[0] if fields is not None
+                           else self._load(info.rel))
             except CorruptPart as err:
                 raise KetoError(f"corrupt part {path}: {err}") from None
             for name in read:
                 pieces[name].append(columns[name][rows])
             order.append(columns["seed"][rows])
         if not order:
-            return {name: (np.zeros((0,) + tuple(d or 0 for d in NUMERIC_FIELDS[name][1]), NUMERIC_FIELDS[name][0])
-                           if name in NUMERIC_FIELDS else np.zeros((0,), dtype=str)) for name in wanted}
+            numeric, strings = self.schema.numeric, self.schema.strings
+            return {name: (np.zeros((0,) + tuple(d or 0 for d in numeric[name][1]), numeric[name][0])
+                           if name in numeric else np.zeros((0,) + strings.get(name, ()), dtype=str)) for name in wanted}
         sort = np.argsort(np.concatenate(order), kind="stable")
         out: dict[str, np.ndarray] = {}
         for name in read:
@@ -627,6 +617,7 @@ class Dataset:
             "path": str(self.root), "task": self.meta["task"], "policy": self.meta["policy"],
             "policy_version": self.meta.get("policy_version"), "tools": self.meta["tools"],
             "layout": self.meta.get("layout"), "keto_version": self.meta.get("keto_version"),
+            "measurements": self.schema.to_json(),
             "episodes": n, "successes": successes, "success_rate": successes / n if n else 0.0,
             "grasped": grasped, "grasp_success_rate": grasped / n if n else 0.0,
             "families": families, "failures": dict(sorted(failures.items())),
@@ -660,6 +651,7 @@ def format_info(info: dict[str, Any]) -> str:
         lines.append(f"  family {fam}: {d['successes']}/{d['episodes']} = {100 * d['success_rate']:.1f}%")
     failures = ", ".join(f"{k} {v}" for k, v in info["failures"].items()) or "none"
     lines.append(f"failures: {failures}")
+    lines.append(f"measurements: {Schema.from_json(info['measurements']).describe()}")
     lines.append(f"storage: {info['shards']} shards, {info['parts']} parts, {_human(info['size_bytes'])} on disk")
     if info["corrupt_parts"]:
         lines.append(f"corrupt parts ({len(info['corrupt_parts'])}, skipped): " +

@@ -250,7 +250,7 @@ class ActionTrainer(Trainer):
 
 def load_action_trials(folders: list[Path]) -> ActionData:
     """All labelled trials of the given ``keto collect`` dataset folders, as End-to-End training data."""
-    from keto.data import open_dataset
+    from keto.data.store import open_dataset
 
     fields = ("points", "action", "target", "receiver", "success", "failure")
     parts: dict[str, list[np.ndarray]] = {k: [] for k in fields}
