@@ -13,8 +13,7 @@ import pytest
 import torch
 
 from keto.errors import KetoError
-from keto.models.action_net import (ACTION, ActionData, ActionGenerator, ActionTrainer, action_to_relative,
-                                    relative_to_action)
+from keto.models.action_net import ACTION, ActionData, ActionGenerator, ActionTrainer, action_to_relative, relative_to_action
 from keto.models.frame import CanonicalFrame
 from keto.models.networks import NetConfig
 from keto.policies.base import KeypointPolicy, Policy

@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 from matplotlib.colors import to_rgb
 
+from conftest import one_error_line
 from keto.cli import main
 from keto.evaluation import EvalConfig, policy_rng
 from keto.render import FUNCTION_COLOUR, GRASP_COLOUR
-from conftest import one_error_line
 
 GRID_TASKS = ("hammer", "push", "reach")
 GRID_TOOLS, GRID_COUNT, GRID_SEED = "test/other", 2, 5
@@ -208,6 +208,7 @@ def small_results(tmp_path) -> Path:
     (["--grid", "--count", "0"], "--count"),
     (["--grid", "--count", "-2"], "--count"),
     (["--grid", "--policy", "noop"], "keypoints"),
+    (["--grid", "--policy", "end-to-end"], "keypoint policies: heuristic, oracle, keto, template"),
     (["--grid", "--video", "{tmp}/v.gif"], "--video"),
     (["--grid", "--checkpoint", "{tmp}"], "TASK=FOLDER"),
     (["--grid", "--out", "{tmp}/grid.jpg"], ".png"),
@@ -223,7 +224,7 @@ def small_results(tmp_path) -> Path:
     (["--from", "{results}", "--episode", "0", "--video", "{tmp}/clip.avi"], ".gif or .mp4"),
     (["--from", "{results}", "--episode", "0", "--video", "{tmp}/clip.mp4", "--no-ffmpeg"], "imageio-ffmpeg"),
     (["--task", "nail"], "nail"),
-], ids=["grid-task", "grid-task-twice", "count-zero", "count-negative", "grid-noop", "grid-video",
+], ids=["grid-task", "grid-task-twice", "count-zero", "count-negative", "grid-noop", "grid-end-to-end", "grid-video",
         "grid-checkpoint", "grid-suffix", "grid-json-clash", "tasks-without-grid", "from-missing", "from-corrupt",
         "from-not-results", "episode-out-of-range", "from-without-episode", "from-with-task",
         "episode-without-from", "video-suffix", "mp4-without-ffmpeg", "task"])

@@ -146,6 +146,26 @@ def test_match_is_deterministic_and_ignores_the_rng(policy, trials):
     assert np.array_equal(a, b)
 
 
+def test_explore_copies_one_of_the_better_half_of_the_nearest_templates(library, trials):
+    from keto.policies.template import RERANK
+
+    query, _ = moved_target(trials, 1.0)
+    obs = {"points": query.astype(np.float32)}
+    ranked = TemplateMatcher(library).ranked(query)
+    assert len(ranked) == RERANK and ranked[0].index == TemplateMatcher(library).match(query).index == 0
+    assert [m.distance for m in ranked] == sorted(m.distance for m in ranked)
+    explorer = TemplatePolicy("hammer", library, explore=1.0)
+    picked = set()
+    for seed in range(12):
+        explorer.keypoints(obs, np.random.default_rng(seed))
+        picked.add(explorer.last_match.index)
+    assert picked <= {m.index for m in ranked[:RERANK // 2]} and len(picked) > 1
+    # without exploration the policy's generator is not drawn from: episodes stay as they were
+    rng = np.random.default_rng(5)
+    TemplatePolicy("hammer", library).keypoints(obs, rng)
+    assert rng.random() == np.random.default_rng(5).random()
+
+
 def test_match_transform_round_trip():
     m = Match(0, 0.7, True, 0.0, np.array([0.1, 0.2]), np.array([0.5, -0.1]))
     p = np.array([[0.3, 0.25, 0.02], [0.1, 0.2, 0.0]])
@@ -197,12 +217,13 @@ def test_library_save_load_round_trip(library, trials, tmp_path):
 
 
 def test_library_from_datasets(trials, tmp_path):
-    from keto.data.store import record_to_row, write_part
+    from keto.data.schema import Schema, record_to_row
+    from keto.data.store import new_meta, write_part
 
     points, kps, yaws = trials
     folder = tmp_path / "ds"
     (folder / "shards" / "shard-000").mkdir(parents=True)
-    (folder / "dataset.json").write_text(json.dumps({"format": "keto-dataset", "format_version": 1, "task": "push"}))
+    (folder / "dataset.json").write_text(json.dumps(new_meta("push")))
     rows = []
     for i in range(4):
         action = np.array([*kps[i, 0], yaws[i], 0.5, 0.0, 0.0])
@@ -210,7 +231,7 @@ def test_library_from_datasets(trials, tmp_path):
                                    "grasp_yaw": yaws[i], "target": np.zeros(3), "receiver": np.zeros(3),
                                    "success": i != 1, "grasped": True, "tool": f"train/hammer/{i:04d}",
                                    "failure": None, "policy": "heuristic", "policy_version": "1"}, "push"))
-    write_part(folder / "shards" / "shard-000" / "part-000001.h5", rows, {"task": "push"})
+    write_part(folder / "shards" / "shard-000" / "part-000001.h5", rows, {"task": "push"}, Schema.for_task("push"))
     lib = TemplateLibrary.from_datasets([folder])
     assert lib.tools.tolist() == ["train/hammer/0000", "train/hammer/0002", "train/hammer/0003"]
     assert np.allclose(lib.grasp_yaw, yaws[[0, 2, 3]])

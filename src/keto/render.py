@@ -57,8 +57,13 @@ GRID_LEFT, GRID_RIGHT, GRID_TOP, GRID_BOTTOM = 34, 8, 56, 44
 #: the crop around a tool: this much margin (m) around the cloud and keypoints, at least this wide
 GRID_MARGIN, GRID_MIN_SPAN = 0.02, 0.12
 GRID_KIND = "keto-keypoint-grid"
-#: policies that have keypoints to draw
-KEYPOINT_POLICIES = ("heuristic", "oracle", "keto", "template")
+
+
+def keypoint_policies() -> tuple[str, ...]:
+    """The methods whose policies have keypoints to draw (from the method registry)."""
+    from keto.methods import methods
+
+    return tuple(m.name for m in methods() if m.keypoints)
 
 
 @dataclass
@@ -290,12 +295,16 @@ def predict_grid(tasks: list[str], policy: str, tools: str, count: int, seed: in
     ``policy_version`` (task -> version), and with ``image`` ``rgb`` and ``camera``.
     """
     from keto.env import KetoEnv
+    from keto.methods import get_method
     from keto.policies import KeypointPolicy, make_policy
     from keto.tasks import TASKS, make_task
 
     for task in tasks:
         if task not in TASKS:
             raise KetoError(f"unknown task {task!r} in --tasks (expected some of {', '.join(TASKS)})")
+    if not get_method(policy).keypoints:  # before any world is built or model loaded
+        raise KetoError(f"the {policy} policy predicts no keypoints to draw "
+                        f"(keypoint policies: {', '.join(keypoint_policies())})")
     checkpoints = checkpoints or {}
     env = KetoEnv(tasks[0], tools, layout="fixed", visual=image)
     rows: list[dict[str, Any]] = []
@@ -305,7 +314,7 @@ def predict_grid(tasks: list[str], policy: str, tools: str, count: int, seed: in
             pol = make_policy(policy, task, checkpoints.get(task), explore)
             if not isinstance(pol, KeypointPolicy):
                 raise KetoError(f"the {policy} policy predicts no keypoints to draw "
-                                f"(keypoint policies: {', '.join(KEYPOINT_POLICIES)})")
+                                f"(keypoint policies: {', '.join(keypoint_policies())})")
             if pol.privileged and not all(t.labelled for t in env.tools):
                 unlabelled = next(t.name for t in env.tools if not t.labelled)
                 raise KetoError(f"the {policy} policy needs tools with labelled parts; {unlabelled!r} has none")
@@ -389,7 +398,7 @@ def keypoint_grid(tasks: list[str], policy: str, tools: str, count: int, seed: i
                 ax.set_title(task, fontsize=12, pad=4)
             if c == 0:
                 ax.set_ylabel(f"{row['tool']}  (seed {row['seed']})", fontsize=8)
-            to_png = lambda uv: [float(v) for v in _display_to_png(ax, uv, height)]  # noqa: E731
+            to_png = lambda uv, ax=ax: [float(v) for v in _display_to_png(ax, uv, height)]  # noqa: E731
             effect = kp.effect[:2] - kp.function[:2]
             cells.append({
                 "row": r, "column": c, "task": task, "tool": row["tool"], "tool_index": row["tool_index"],

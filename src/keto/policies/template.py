@@ -59,7 +59,7 @@ from scipy.spatial import cKDTree
 from keto.errors import KetoError
 from keto.formats import check_format
 from keto.keypoints import Keypoints
-from keto.policies.base import KeypointPolicy
+from keto.policies.base import KeypointPolicy, explored_rank
 from keto.policies.heuristic import validate_cloud
 
 FORMAT = "keto-templates"
@@ -244,15 +244,17 @@ class TemplateLibrary:
                       rng: np.random.Generator | int | None = None,
                       points_per_template: int = POINTS_PER_TEMPLATE) -> TemplateLibrary:
         """Templates from the successful trials of :mod:`keto.data` dataset folders (all of one task)."""
-        from keto.data import open_dataset
+        from keto.data.store import open_dataset
 
         folders = [Path(f) for f in folders]
         fields = ("points", "keypoints", "success", "grasp", "tool", "task")
         parts: dict[str, list[np.ndarray]] = {name: [] for name in fields}
+        episodes = []
         for folder in folders:
             if not (folder / "dataset.json").is_file():
                 raise KetoError(f"{folder} is not a keto dataset folder (no dataset.json)")
             arrays = open_dataset(folder).arrays(fields)
+            episodes.append(len(arrays["points"]))
             if len(arrays["points"]) == 0:
                 continue
             for name in fields:
@@ -267,7 +269,8 @@ class TemplateLibrary:
             stacked["points"], stacked["keypoints"], stacked["success"], grasp_yaw=stacked["grasp"][:, 3],
             tools=stacked["tool"].tolist(), max_templates=max_templates, rng=rng,
             points_per_template=points_per_template,
-            meta={"task": tasks[0], "sources": [str(f) for f in folders]})
+            # the episode count per source tells a library of a dataset that has grown since
+            meta={"task": tasks[0], "sources": [str(f) for f in folders], "episodes": episodes})
 
     @staticmethod
     def open(path: str | os.PathLike[str], **kwargs: Any) -> TemplateLibrary:
@@ -448,6 +451,11 @@ class TemplateMatcher:
 
     def match(self, points: np.ndarray) -> Match:
         """The best template for a query cloud (N, 3)."""
+        return self.ranked(points)[0]
+
+    def ranked(self, points: np.ndarray) -> list[Match]:
+        """The ``rerank`` nearest templates for a query cloud (N, 3), nearest first (the first is
+        :meth:`match`'s)."""
         points = validate_cloud(points)
         target = points[:, :2].mean(axis=0)
         query = points.copy()
@@ -473,15 +481,16 @@ class TemplateMatcher:
             refined = []
             for d0, yaw0, v in results[:REFINE]:
                 span = self.step * 0.25
-                res = minimize_scalar(lambda a: float(self._exact(v, np.array([a]), query, query_tree, query_sub)[0]),
+                res = minimize_scalar(lambda a, v=v: float(self._exact(v, np.array([a]), query, query_tree, query_sub)[0]),
                                       bounds=(yaw0 - span, yaw0 + span), method="bounded",
                                       options={"xatol": np.radians(0.05)})
                 refined.append((float(res.fun), float(res.x), v) if res.fun < d0 else (d0, yaw0, v))
+            # refining only lowers a distance, so the list stays sorted
             results = sorted(refined) + results[REFINE:]
-        distance, yaw, v = results[0]
-        index = int(self.variant_index[v])
-        return Match(index, float((yaw + np.pi) % (2 * np.pi) - np.pi), bool(self.variant_mirrored[v]), distance,
-                     self.library.centroids[index, :2].copy(), target)
+        return [Match(int(self.variant_index[v]), float((yaw + np.pi) % (2 * np.pi) - np.pi),
+                      bool(self.variant_mirrored[v]), distance, self.library.centroids[int(self.variant_index[v]), :2].copy(),
+                      target.copy())
+                for distance, yaw, v in results]
 
 
 # ------------------------------------------------------------------------------------- policy
@@ -493,12 +502,16 @@ class TemplatePolicy(KeypointPolicy):
         task: task name; must match the library's task when it records one.
         library: a :class:`TemplateLibrary`, or a path for :meth:`TemplateLibrary.open`.
         search_yaw, yaw_steps, mirror, rerank: see :class:`TemplateMatcher`.
+        explore: probability of copying a template drawn from the better half of the ``rerank``
+            nearest instead of the nearest (:func:`~keto.policies.base.explored_rank`, the learned
+            policies' rule), so the trials Template collects for itself also label other templates.
     """
 
     name = "template"
 
     def __init__(self, task: str, library: TemplateLibrary | str | os.PathLike[str], *, search_yaw: bool = True,
-                 yaw_steps: int = YAW_STEPS, mirror: bool = False, rerank: int = RERANK) -> None:
+                 yaw_steps: int = YAW_STEPS, mirror: bool = False, rerank: int = RERANK,
+                 explore: float = 0.0) -> None:
         from keto.tasks import TASKS
 
         if task not in TASKS:
@@ -512,13 +525,18 @@ class TemplatePolicy(KeypointPolicy):
         self.matcher = TemplateMatcher(library, search_yaw=search_yaw, yaw_steps=yaw_steps, mirror=mirror,
                                        rerank=rerank)
         self.version = library.digest
+        self.explore = explore
         self.last_match: Match | None = None
 
     def match(self, points: np.ndarray) -> Match:
         return self.matcher.match(points)
 
     def keypoints(self, obs, rng, privileged=None) -> Keypoints:
-        m = self.match(obs["points"])
+        if self.explore > 0:
+            ranked = self.matcher.ranked(obs["points"])
+            m = ranked[explored_rank(len(ranked), self.explore, rng)]
+        else:
+            m = self.match(obs["points"])
         self.last_match = m
         g, f, e = m.apply(self.library.keypoints[m.index])
         return Keypoints(g, m.apply_yaw(float(self.library.grasp_yaw[m.index])), f, e)
