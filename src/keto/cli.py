@@ -60,13 +60,25 @@ def _output_file(path: str) -> Path:
     return out
 
 
+def _policies() -> str:
+    """The policies --policy takes, from the method registry (plug-ins included)."""
+    from keto.methods import method_names
+
+    return ", ".join(method_names())
+
+
+def _learned() -> str:
+    from keto.methods import methods
+
+    return ", ".join(m.name for m in methods() if m.trains)
+
+
 def _policy_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", default=None,
-                        help="--policy keto: model folder (default: the shipped model); "
-                             "--policy template: template library (.npz) or dataset folders; "
-                             "--policy end-to-end: model folder")
+                        help=f"what a learned policy ({_learned()}) loads: its model folder (default: the task's "
+                             "shipped model, where one ships); template: a library (.npz) or dataset folders")
     parser.add_argument("--explore", type=float, default=0.0,
-                        help="keto policy: probability of trying a lower-ranked candidate")
+                        help="learned policies: probability of trying a lower-ranked candidate")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -76,7 +88,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     ev = sub.add_parser("evaluate", help="run episodes of a task with a policy and report the success rate")
     ev.add_argument("--task", default="hammer", help="hammer, push, reach or pull")
-    ev.add_argument("--policy", default="oracle", help="noop, random, heuristic, oracle, keto, template or end-to-end")
+    ev.add_argument("--policy", default="oracle", help=_policies())
     ev.add_argument("--tools", default="test/hammer", help="built-in set (test/hammer, ...) or a folder of tools")
     ev.add_argument("--episodes", type=_positive("--episodes"), default=100)
     ev.add_argument("--seed", type=_non_negative("--seed"), default=0)
@@ -98,7 +110,7 @@ def build_parser() -> argparse.ArgumentParser:
     ren = sub.add_parser("render", help="draw an episode's keypoints on the top-down view (and record a clip), "
                                          "replay an episode of a results JSON, or draw a keypoint grid")
     ren.add_argument("--task", default=None, help="hammer, push, reach or pull (default hammer)")
-    ren.add_argument("--policy", default=None, help="default heuristic; with --grid keto")
+    ren.add_argument("--policy", default=None, help=f"{_policies()} (default heuristic; with --grid keto)")
     ren.add_argument("--tools", default=None, help="built-in set or folder of tools (default test/hammer)")
     ren.add_argument("--seed", type=_non_negative("--seed"), default=None,
                      help="env seed (default 0); with --grid the first row's, row i uses SEED+i")
@@ -106,9 +118,10 @@ def build_parser() -> argparse.ArgumentParser:
                      help="which tool of the spec (default: drawn from the seed)")
     ren.add_argument("--layout", default=None, help="fixed (default) or random")
     ren.add_argument("--checkpoint", default=None,
-                     help="model for --policy keto, template or end-to-end; with --grid one folder per task "
+                     help=f"what a learned policy ({_learned()}) loads; with --grid one per task "
                           "as TASK=FOLDER,TASK=FOLDER (default: the shipped models)")
-    ren.add_argument("--explore", type=float, default=None, help="keto policy: probability of a lower-ranked candidate")
+    ren.add_argument("--explore", type=float, default=None,
+                     help="learned policies: probability of a lower-ranked candidate")
     ren.add_argument("--from", dest="from_json", type=Path, default=None, metavar="RESULTS.json",
                      help="replay an episode of a results JSON of keto evaluate --json (its task, policy, "
                           "checkpoint, tools, layout and seed) and check its outcome against the record")
@@ -126,7 +139,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     bench = sub.add_parser("bench", help="time episodes and print where the time goes")
     bench.add_argument("--task", default="hammer")
-    bench.add_argument("--policy", default="oracle")
+    bench.add_argument("--policy", default="oracle", help=_policies())
     bench.add_argument("--tools", default="test/hammer")
     bench.add_argument("--episodes", type=_positive("--episodes"), default=20)
     bench.add_argument("--json", type=_output_file, default=None)
@@ -134,7 +147,7 @@ def build_parser() -> argparse.ArgumentParser:
     col = sub.add_parser("collect", help="run episodes and store observations, keypoints, actions and outcomes "
                                          "(HDF5 shards; rerun the same command to resume)")
     col.add_argument("--task", default="hammer", help="hammer, push, reach or pull")
-    col.add_argument("--policy", default="oracle", help="noop, random, heuristic, oracle, keto, template or end-to-end")
+    col.add_argument("--policy", default="oracle", help=_policies())
     col.add_argument("--tools", default="test/hammer", help="built-in set (test/hammer, ...) or a folder of tools")
     col.add_argument("--episodes", type=_positive("--episodes"), default=100, help="seeds SEED .. SEED+EPISODES-1")
     col.add_argument("--seed", type=_non_negative("--seed"), default=0)
@@ -160,8 +173,10 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--resume", action="store_true", help="continue the run in --out")
     tr.add_argument("--quiet", action="store_true")
 
-    ss = sub.add_parser("selfsup", help="the self-supervised loop: heuristic bootstrap, then collect/train/evaluate")
+    ss = sub.add_parser("selfsup", help="the self-supervised loop of a learning method: heuristic bootstrap, then "
+                                        "collect with its own checkpoint / refit / evaluate on the validation tools")
     ss.add_argument("--task", required=True)
+    ss.add_argument("--method", default="keto", help="the learning method (a registry name that trains)")
     ss.add_argument("--rounds", type=_positive("--rounds"), default=4)
     ss.add_argument("--episodes-per-round", type=_positive("--episodes-per-round"), default=400)
     ss.add_argument("--eval-episodes", type=_positive("--eval-episodes"), default=100)
@@ -176,8 +191,13 @@ def build_parser() -> argparse.ArgumentParser:
                                           "x method cell, write results.json, report.md/html and the figures "
                                           "(rerun the same command to resume)")
     bm.add_argument("--tasks", default="hammer,push,reach", help="comma-separated tasks")
-    bm.add_argument("--methods", default="heuristic,template,end-to-end,keto",
-                    help="comma-separated methods (add oracle for the upper bound)")
+    bm.add_argument("--methods", default=None, help="comma-separated methods of the main table (default: "
+                    "heuristic,template,end-to-end,end-to-end-raw,keto; add oracle for the upper bound)")
+    bm.add_argument("--data", default="own,shared", help="own (each learning method learns from its own trials), "
+                    "shared (the ablation: fitted to the baseline's trials) or both")
+    bm.add_argument("--baseline", default=None, help="the method the others are compared with (default: keto)")
+    bm.add_argument("--confusion-methods", default=None,
+                    help="comma-separated methods of the cross-category experiment (default: keto,template)")
     bm.add_argument("--families", default="hammer,other", help="comma-separated test tool families")
     bm.add_argument("--episodes", type=_positive("--episodes"), default=200, help="episodes per cell")
     bm.add_argument("--confusion-episodes", type=_positive("--confusion-episodes"), default=None,
@@ -193,7 +213,12 @@ def build_parser() -> argparse.ArgumentParser:
                     help="self-supervised rounds of the single-family runs (default: --rounds)")
     bm.add_argument("--round-eval-episodes", type=_positive("--round-eval-episodes"), default=100,
                     help="test episodes per family after each training round (the learning curve)")
-    bm.add_argument("--out", type=Path, required=True, help="benchmark folder")
+    bm.add_argument("--out", type=Path, help="benchmark folder")
+    bm.add_argument("--verify", nargs=2, metavar=("K", "OUT"), default=None,
+                    help="replay K random episodes of every cell of the benchmark folder OUT and compare them with "
+                         "the stored records (exit 1 at the first difference)")
+    bm.add_argument("--verify-seed", type=_non_negative("--verify-seed"), default=0,
+                    help="seed of the choice of episodes to replay")
     bm.add_argument("--quiet", action="store_true", help="no progress bars")
 
     data = sub.add_parser("dataset", help="inspect or export a collected dataset")
@@ -380,8 +405,8 @@ def _render_grid(args: argparse.Namespace) -> int:
                    explore=explore).validate()
     doc = keypoint_grid(tasks, policy, tools, count, seed, args.out, checkpoints, explore)
     json_path = args.out.with_suffix(".json")
-    print(f"wrote {args.out} and {json_path}: {policy} keypoints of {count} tool{'s' if count != 1 else ''} x {len(tasks)} tasks "
-          f"({', '.join(tasks)}) on {tools}, seeds {seed}-{seed + count - 1}, {len(doc['cells'])} cells")
+    print(f"wrote {args.out} and {json_path}: {policy} keypoints of {count} tool{'s' if count != 1 else ''} x "
+          f"{len(tasks)} tasks ({', '.join(tasks)}) on {tools}, seeds {seed}-{seed + count - 1}, {len(doc['cells'])} cells")
     return 0
 
 
@@ -469,36 +494,46 @@ def _cmd_selfsup(args: argparse.Namespace) -> int:
         raise KetoError(f"unknown task {args.task!r} (expected one of {', '.join(TASKS)})")
     if not 0.0 <= args.explore <= 1.0:
         raise KetoError(f"--explore must be within [0, 1], got {args.explore}")
-    config = SelfSupConfig(task=args.task, out=args.out, rounds=args.rounds,
+    config = SelfSupConfig(task=args.task, out=args.out, method=args.method, rounds=args.rounds,
                            episodes_per_round=args.episodes_per_round, eval_episodes=args.eval_episodes,
                            workers=args.workers, explore=args.explore, iterations=args.iterations, seed=args.seed)
     curve = run_selfsup(config, progress=not args.quiet)
     for point in curve["rounds"]:
-        rates = ", ".join(f"test/{f} {100 * point[f]['success_rate']:.1f}%" for f in ("hammer", "other"))
+        rates = ", ".join(f"val/{f} {100 * point[f]['success_rate']:.1f}%" for f in ("hammer", "other"))
         print(f"round {point['round']}: {point['trials']} trials, {rates}")
     print(f"learning curve in {args.out / 'curve.png'} and {args.out / 'curve.json'}")
     return 0
 
 
 def _cmd_benchmark(args: argparse.Namespace) -> int:
-    import shlex
+    from keto.benchmark import BenchmarkConfig, command_line, run_benchmark
 
-    from keto.benchmark import BenchmarkConfig, run_benchmark
+    if args.verify is not None:
+        from keto.verify import verify
 
+        k_text, folder = args.verify
+        k = _whole("--verify K", 1)(k_text)
+        return verify(Path(folder), k, seed=args.verify_seed)
+    if args.out is None:
+        raise KetoError("keto benchmark needs --out FOLDER (or --verify K OUT)")
     if args.out.exists() and not args.out.is_dir():
         raise KetoError(f"--out {args.out} exists and is not a folder")
     split = lambda text: tuple(v.strip() for v in text.split(",") if v.strip())  # noqa: E731
-    config = BenchmarkConfig(out=args.out, tasks=split(args.tasks), methods=split(args.methods),
-                             families=split(args.families), episodes=args.episodes, confusion=not args.no_confusion,
+    given = {name: split(getattr(args, name)) for name in ("methods", "confusion_methods")
+             if getattr(args, name) is not None}
+    if args.baseline is not None:
+        given["baseline"] = args.baseline
+    config = BenchmarkConfig(out=args.out, tasks=split(args.tasks), families=split(args.families),
+                             episodes=args.episodes, data=split(args.data), confusion=not args.no_confusion,
                              confusion_episodes=args.confusion_episodes or args.episodes, seed=args.seed,
                              workers=args.workers, rounds=args.rounds, episodes_per_round=args.episodes_per_round,
                              iterations=args.iterations, round_eval_episodes=args.round_eval_episodes,
-                             confusion_rounds=args.confusion_rounds)
-    result = run_benchmark(config, command=shlex.join(["keto", *args.argv]), progress=not args.quiet)
+                             confusion_rounds=args.confusion_rounds, **given)
+    result = run_benchmark(config, command=command_line(args.argv), progress=not args.quiet)
     verdicts = [c["verdict"] for c in result["comparisons"]]
     summary = ", ".join(f"{verdicts.count(v)} {v}" for v in ("better", "tie", "worse") if v in verdicts)
-    print(f"{len(result['cells'])} cells; KETO against the baselines: {summary or 'no comparison'}; "
-          f"report in {args.out / 'report.md'}")
+    print(f"{len(result['cells'])} cells; {config.baseline} against the others (Holm-adjusted): "
+          f"{summary or 'no comparison'}; report in {args.out / 'report.md'}")
     return 0
 
 
@@ -526,8 +561,8 @@ def _cmd_dataset(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
     try:
+        parser = build_parser()  # reads the method registry: a broken plug-in is a user error too
         args = parser.parse_args(argv)
         args.argv = list(sys.argv[1:] if argv is None else argv)  # the command line, for reports
         if args.command is None:

@@ -1,4 +1,5 @@
-"""Small statistics used in every report: success rates with Wilson score intervals."""
+"""Small statistics used in every report: Wilson score intervals for success rates and Holm's
+adjustment of a family of paired tests."""
 
 from __future__ import annotations
 
@@ -23,3 +24,22 @@ def wilson_interval(successes: int, trials: int, z: float = 1.959963984540054) -
     lo = 0.0 if successes == 0 else max(0.0, centre - half)
     hi = 1.0 if successes == trials else min(1.0, centre + half)
     return lo, hi
+
+
+def holm(p_values: list[float]) -> list[float]:
+    """Holm's step-down adjustment of a family of p values, in the order given.
+
+    The k-th smallest of m p values is multiplied by (m - k + 1), the products are made
+    non-decreasing in that order and capped at 1. Rejecting where the adjusted p is below alpha
+    keeps the chance of any false rejection in the family below alpha, whatever their dependence.
+    """
+    m = len(p_values)
+    order = sorted(range(m), key=lambda i: p_values[i])
+    adjusted = [0.0] * m
+    running = 0.0
+    for k, i in enumerate(order):
+        if not 0.0 <= p_values[i] <= 1.0:
+            raise ValueError(f"a p value must be within [0, 1], got {p_values[i]}")
+        running = max(running, min(1.0, (m - k) * p_values[i]))
+        adjusted[i] = running
+    return adjusted
