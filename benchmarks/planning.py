@@ -35,7 +35,7 @@ def main() -> None:
     from keto.env import KetoEnv
     from keto.evaluation import policy_rng
     from keto.grasping import sample_grasps, select_grasp
-    from keto.policies import make_policy
+    from keto.methods import make_policy
 
     env = KetoEnv(args.task, "test/hammer")
     policy = make_policy(args.policy, args.task, args.checkpoint)

@@ -28,9 +28,8 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
 import cvxpy as cp
+import numpy as np
 
 from keto.keypoints import Keypoints
 from keto.optimize import DEFAULT_WORKSPACE, Workspace, build_constraints, build_qp, solve_pose

@@ -11,8 +11,8 @@ from pathlib import Path
 import pytest
 import trimesh
 
-from keto.cli import main
 from conftest import one_error_line
+from keto.cli import main
 
 RESULT_KEYS = {"task", "policy", "tools", "episodes", "successes", "success_rate", "ci95", "grasp_success_rate",
                "episodes_per_second", "records"}

@@ -20,7 +20,7 @@ from keto.env import FAILURES, KetoEnv, measurements
 from keto.errors import KetoError
 from keto.evaluation import EvalConfig, policy_rng, run_episode
 from keto.keypoints import Keypoints
-from keto.policies import make_policy
+from keto.methods import make_policy
 from keto.policies.base import keypoints_to_action
 from keto.sim.camera import NUM_POINTS, CameraConfig
 from keto.sim.pybullet import p

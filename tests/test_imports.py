@@ -78,8 +78,16 @@ def import_graph() -> dict[str, set[str]]:
                 if target.split(".")[0] != PACKAGE:
                     continue
                 hit = _known(target, modules)
-                if hit is not None and hit != name:
-                    graph[name].add(hit)
+                if hit is None or hit == name:
+                    continue
+                graph[name].add(hit)
+                # importing keto.a.b first runs keto/a/__init__: an edge too, except into the
+                # importer's own packages (already being initialised when it runs)
+                parts = hit.split(".")
+                for depth in range(2, len(parts)):
+                    parent = ".".join(parts[:depth])
+                    if parent in modules and not (name + ".").startswith(parent + "."):
+                        graph[name].add(parent)
     return graph
 
 

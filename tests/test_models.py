@@ -14,13 +14,13 @@ import numpy as np
 import pytest
 import torch
 
+from conftest import one_error_line
 from keto.errors import KetoError
 from keto.models import CanonicalFrame, KeypointEvaluator, KeypointGenerator, NetConfig
 from keto.models.frame import SCALE
 from keto.models.generator import triples_to_canonical, triples_to_world
 from keto.tools import builtin_set
 from keto.training import TrainConfig, Trainer, TrialData, roc_auc
-from conftest import one_error_line
 
 torch.set_num_threads(1)
 

@@ -12,8 +12,17 @@ from hypothesis import HealthCheck, assume, event, given, settings
 from hypothesis import strategies as st
 
 from keto.keypoints import Keypoints
-from keto.optimize import (DEFAULT_WORKSPACE, PoseInfeasibleError, Workspace, build_constraints, build_qp,
-                           keypoints_to_pose, keypoints_to_pose_constrained, solve_pose, tool_geometry)
+from keto.optimize import (
+    DEFAULT_WORKSPACE,
+    PoseInfeasibleError,
+    Workspace,
+    build_constraints,
+    build_qp,
+    keypoints_to_pose,
+    keypoints_to_pose_constrained,
+    solve_pose,
+    tool_geometry,
+)
 
 SETTINGS = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 AXES = {"+x": (1.0, 0.0), "-x": (-1.0, 0.0), "+y": (0.0, 1.0), "-y": (0.0, -1.0)}

@@ -45,7 +45,7 @@ def synthetic_capture(seed: int = 0, noise: float = 0.0015, tilt_deg: float = 4.
     return depth.copy(), dict(truth)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _synthetic_capture(seed: int, noise: float, tilt_deg: float, clutter: bool):
     """Depth (H, W) of a T tool on a tilted table seen from above, and the truth.
 

@@ -95,7 +95,7 @@ def test_grid_draws_the_keypoints_where_the_json_says(grid):
 
 def test_grid_keypoints_are_what_the_policy_predicts(grid):
     from keto.env import KetoEnv
-    from keto.policies import make_policy
+    from keto.methods import make_policy
 
     _, _, doc = grid
     cells = {(c["row"], c["task"]): c for c in doc["cells"]}

@@ -15,8 +15,21 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from keto.errors import KetoError
-from keto.tools import (BUILTIN_SETS, SET_SIZE, SPLIT_SIZES, Part, Tool, builtin_set, describe_tools, export_set, export_tool,
-                        generate_tool, load_exported, load_mesh, load_urdf, resolve_tools)
+from keto.tools import (
+    BUILTIN_SETS,
+    SPLIT_SIZES,
+    Part,
+    Tool,
+    builtin_set,
+    describe_tools,
+    export_set,
+    export_tool,
+    generate_tool,
+    load_exported,
+    load_mesh,
+    load_urdf,
+    resolve_tools,
+)
 from keto.tools.generator import OTHER_KINDS
 
 IDENTITY = (0.0, 0.0, 0.0, 1.0)

@@ -72,8 +72,9 @@ def _save_small(source: Path, target: Path) -> None:
 
 def grid(captures: Path) -> None:
     """The paper-style figure: the same predictions (same options, same seed) drawn in one grid."""
-    from keto.predict import Options, _legend_handles, draw, predict
     from matplotlib.patches import Patch
+
+    from keto.predict import Options, _legend_handles, draw, predict
 
     fig, axes = plt.subplots(len(CAPTURES), len(TASKS), figsize=(2.6 * len(TASKS), 2.6 * len(CAPTURES) + 0.5),
                              dpi=110)

@@ -83,7 +83,7 @@ class Runner:
 
     def __init__(self, config: EvalConfig) -> None:
         from keto.env import KetoEnv, measurements
-        from keto.policies import make_policy
+        from keto.methods import make_policy
 
         self.config = config
         #: what the records keep besides success, grasp and failure: everything the task declares

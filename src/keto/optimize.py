@@ -154,8 +154,9 @@ with t_x = 0 and w_x < 0, and a target with a negative coordinate cannot be reac
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import NamedTuple, Sequence
+from typing import NamedTuple
 
 import numpy as np
 

@@ -122,7 +122,8 @@ def render_episode(task: str, policy: str, tools: str, seed: int, out: Path, vid
     import matplotlib.pyplot as plt
 
     from keto.env import KetoEnv
-    from keto.policies import KeypointPolicy, make_policy
+    from keto.methods import make_policy
+    from keto.policies import KeypointPolicy
 
     if video is not None:
         check_clip_path(Path(video))
@@ -295,8 +296,8 @@ def predict_grid(tasks: list[str], policy: str, tools: str, count: int, seed: in
     ``policy_version`` (task -> version), and with ``image`` ``rgb`` and ``camera``.
     """
     from keto.env import KetoEnv
-    from keto.methods import get_method
-    from keto.policies import KeypointPolicy, make_policy
+    from keto.methods import get_method, make_policy
+    from keto.policies import KeypointPolicy
     from keto.tasks import TASKS, make_task
 
     for task in tasks:

@@ -116,7 +116,7 @@ def _check_config(cfg: CollectConfig) -> None:
 
 def _identity(cfg: CollectConfig) -> dict[str, Any]:
     """Load the tools and policy (without starting a simulator) and describe what is collected."""
-    from keto.policies import make_policy
+    from keto.methods import make_policy
     from keto.tools import resolve_tools
 
     tools = resolve_tools(cfg.tools)

@@ -41,6 +41,7 @@ from __future__ import annotations
 import importlib
 import os
 from functools import cache
+from typing import TYPE_CHECKING
 
 from keto.errors import KetoError
 from keto.methods.base import Budget, Method
@@ -52,6 +53,9 @@ from keto.methods.noop import Noop
 from keto.methods.oracle import Oracle
 from keto.methods.random import Random
 from keto.methods.template import Template
+
+if TYPE_CHECKING:
+    from keto.policies.base import Policy
 
 #: the built-in methods, in the order keto lists them
 BUILTIN: tuple[Method, ...] = (
@@ -97,6 +101,12 @@ def get_method(name: str) -> Method:
         if method.name == name:
             return method
     raise KetoError(f"unknown method {name!r} (known: {', '.join(m.name for m in known)})")
+
+
+def make_policy(name: str, task: str, checkpoint: str | None = None, explore: float = 0.0) -> Policy:
+    """The policy of method ``name`` for ``task`` (:meth:`Method.policy`): learned methods load
+    ``checkpoint`` (default: the task's shipped model, where one ships)."""
+    return get_method(name).policy(task, checkpoint, explore)
 
 
 def _check(method: object, origin: str) -> Method:
@@ -153,4 +163,5 @@ def _env_methods(value: str) -> tuple[tuple[str, Method], ...]:
     return tuple((f"{ENV_VAR} entry {e!r}", _load(e, f"{ENV_VAR} entry {e!r}")) for e in entries)
 
 
-__all__ = ["BUILTIN", "Budget", "ENTRY_POINT_GROUP", "ENV_VAR", "Method", "get_method", "method_names", "methods"]
+__all__ = ["BUILTIN", "Budget", "ENTRY_POINT_GROUP", "ENV_VAR", "Method", "get_method", "make_policy", "method_names",
+           "methods"]

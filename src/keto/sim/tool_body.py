@@ -14,8 +14,8 @@ import os
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from keto.sim.pybullet import Sim, p
 from keto.cache import cache_dir
+from keto.sim.pybullet import Sim, p
 from keto.tools.model import Part, Tool
 
 ROLE_COLORS = {"handle": (0.72, 0.52, 0.30, 1.0), "head": (0.55, 0.57, 0.62, 1.0), "part": (0.35, 0.45, 0.65, 1.0),

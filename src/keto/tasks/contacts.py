@@ -7,8 +7,9 @@ PyBullet once for the robot's contacts and once for the tool's, and keeps
   what it touched and the phase the episode was in;
 * per task object, how many steps the tool and the robot were touching it.
 
-A contact is any point in PyBullet's contact manifold, which holds touching points and points
-within the collision margin (about 1 mm); it is the same test the grasp check uses.
+A contact is a point of PyBullet's contact manifold at zero or negative distance: the two
+bodies touch or interpenetrate. The manifold also keeps points a little apart (within the
+collision margin); those are near misses, not touches, and never fail an episode.
 """
 
 from __future__ import annotations
@@ -20,6 +21,8 @@ import numpy as np
 
 from keto.sim.pybullet import Sim, p
 
+#: a manifold point counts as a touch at this distance (m) or less
+TOUCH_DISTANCE = 0.0
 #: the parts of an episode, in order; the environment sets the current one
 PHASES = ("grasp", "lift", "approach", "stroke", "settle", "retreat", "final_lift")
 
@@ -77,7 +80,7 @@ class ContactMonitor:
         touched: set[int] = set()
         for c in p.getContactPoints(bodyA=self.robot, physicsClientId=self.client):
             body = c[2]
-            if body not in fixtures:
+            if body not in fixtures or c[8] > TOUCH_DISTANCE:
                 continue
             i = index.get((body, c[4]))
             if i is not None:
@@ -90,6 +93,6 @@ class ContactMonitor:
         if not index:
             return
         touched = {index[(c[2], c[4])] for c in p.getContactPoints(bodyA=self.tool, physicsClientId=self.client)
-                   if (c[2], c[4]) in index}
+                   if (c[2], c[4]) in index and c[8] <= TOUCH_DISTANCE}
         for i in touched:
             self.tool_steps[i] += 1
