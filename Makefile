@@ -3,13 +3,14 @@
 #   make demo    a small real run of the oracle on hammer, push and reach, and of the shipped KETO
 #                models on non-hammers; results and a keypoint picture in out/
 #   make bench   time episodes per task (one core) and print where the time goes
+#   make lint    ruff (rules E, F, W, I, B, UP; configured in pyproject.toml)
 
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: venv install test demo bench
+.PHONY: venv install test demo bench lint
 
 venv install: $(STAMP)
 
@@ -18,11 +19,14 @@ $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 	$(BIN)/pip install -q "torch==2.13.0"
-	$(BIN)/pip install -q -e ".[test,ray,lerobot,video]"
+	$(BIN)/pip install -q -e ".[test,ray,lerobot,video,lint]"
 	touch $@
 
 test: $(STAMP)
 	$(BIN)/pytest -q
+
+lint: $(STAMP)
+	$(BIN)/ruff check .
 
 demo: $(STAMP)
 	mkdir -p out

@@ -118,8 +118,9 @@ def main(argv: list[str] | None = None) -> int:
         ref = solve_pose(HAMMER, t, r, **kw)
         row = {"case": name, "active": list(ref.active), "solver_path": ref.solver}
         z_by = {"keto clarabel": solve_pose(HAMMER, t, r, method="clarabel", **kw).z}
-        row["keto_active_set_us"] = median_us(lambda: solve_pose(HAMMER, t, r, **kw), n_fast, 100)
-        row["keto_clarabel_us"] = median_us(lambda: solve_pose(HAMMER, t, r, method="clarabel", **kw), n_clar, 20)
+        row["keto_active_set_us"] = median_us(lambda t=t, r=r, kw=kw: solve_pose(HAMMER, t, r, **kw), n_fast, 100)
+        row["keto_clarabel_us"] = median_us(lambda t=t, r=r, kw=kw: solve_pose(HAMMER, t, r, method="clarabel", **kw),
+                                            n_clar, 20)
         for label, solver in (("clarabel", cp.CLARABEL), ("osqp", cp.OSQP)):
             build, param = cvxpy_build_solve(Q, b, H, eps, solver), cvxpy_parametric(Q, b, H, eps, solver)
             with quiet_stdout():

@@ -59,7 +59,7 @@ def grasp_frame(points: np.ndarray, pose: np.ndarray) -> tuple[np.ndarray, np.nd
 # ------------------------------------------------------------------------------- env clouds
 @pytest.mark.parametrize("tools", ["test/hammer", "test/other"])
 def test_every_tool_gets_candidates(scenes, tools):
-    for seed, (points, _, name) in zip(SEEDS, scenes[tools]):
+    for seed, (points, _, name) in zip(SEEDS, scenes[tools], strict=True):
         candidates = sample_grasps(points, np.random.default_rng(seed))
         assert len(candidates) > 0, f"no grasp for {name}"
         assert candidates.poses.shape == (len(candidates), 4)
@@ -71,7 +71,7 @@ def test_every_tool_gets_candidates(scenes, tools):
 @pytest.mark.parametrize("tools", ["test/hammer", "test/other"])
 def test_candidates_fit_the_open_gripper_on_the_true_geometry(scenes, tools):
     """Checked against the tool's real surface, which the sampler never saw."""
-    for seed, (points, surface, name) in zip(SEEDS, scenes[tools]):
+    for seed, (points, surface, name) in zip(SEEDS, scenes[tools], strict=True):
         candidates = sample_grasps(points, np.random.default_rng(seed))
         for pose in candidates.poses:
             u, v = grasp_frame(surface, pose)
@@ -89,7 +89,7 @@ def test_candidates_fit_the_open_gripper_on_the_true_geometry(scenes, tools):
 
 @pytest.mark.parametrize("tools", ["test/hammer", "test/other"])
 def test_fingertips_clear_the_table(scenes, tools):
-    for seed, (points, _, _) in zip(SEEDS, scenes[tools]):
+    for seed, (points, _, _) in zip(SEEDS, scenes[tools], strict=True):
         candidates = sample_grasps(points, np.random.default_rng(seed))
         assert np.all(candidates.poses[:, 2] - FINGERTIP >= 0.003)
 

@@ -467,7 +467,7 @@ def test_metrics_csv(resume_runs):
         lines = (root / name / "metrics.csv").read_text().splitlines()
         header = lines[0].split(",")
         assert header[:2] == ["iteration", "seconds"] and "evaluator_loss" in header and "val_evaluator_auc" in header
-        rows = [dict(zip(header, line.split(","))) for line in lines[1:]]
+        rows = [dict(zip(header, line.split(","), strict=True)) for line in lines[1:]]
         assert [int(r["iteration"]) for r in rows] == [10, 20]  # resuming appends, one header
         assert all(np.isfinite(float(r["cvae_loss"])) and np.isfinite(float(r["evaluator_loss"])) for r in rows)
 

@@ -127,7 +127,7 @@ def test_train_val_and_test_tools_never_coincide(all_tools):
 
 
 def test_sizes_masses_and_resting_pose(all_tools):
-    for name, tools in all_tools.items():
+    for tools in all_tools.values():
         for tool in tools:
             assert tool.labelled and 0.8 <= tool.friction <= 1.0
             (handle,) = tool.parts_with_role("handle")
@@ -216,7 +216,7 @@ def test_export_round_trip_and_pybullet(tmp_path, bullet):
     index = json.loads((tmp_path / "out" / "index.json").read_text())
     assert [e["name"] for e in index["tools"]] == [t.name for t in tools]
     assert [e["folder"] for e in index["tools"]] == [f.name for f in folders]
-    for tool, folder in zip(tools, folders):
+    for tool, folder in zip(tools, folders, strict=True):
         assert sorted(p.name for p in folder.iterdir()) == sorted(
             ["manifest.json", "tool.urdf"] + [f"part_{i:02d}.obj" for i in range(len(tool.parts))])
         manifest = json.loads((folder / "manifest.json").read_text())
@@ -237,7 +237,7 @@ def test_export_round_trip_and_pybullet(tmp_path, bullet):
         base_pos, base_orn = pybullet.getBasePositionAndOrientation(body, physicsClientId=bullet)
         shapes = pybullet.getCollisionShapeData(body, -1, physicsClientId=bullet)
         assert len(shapes) == len(tool.parts)
-        for shape, part in zip(shapes, tool.parts):
+        for shape, part in zip(shapes, tool.parts, strict=True):
             pos, orn = pybullet.multiplyTransforms(base_pos, base_orn, shape[5], shape[6])
             np.testing.assert_allclose(pos, part.position, atol=1e-6)
             assert abs(np.dot(orn, part.quaternion)) == pytest.approx(1.0, abs=1e-6)
@@ -276,7 +276,7 @@ def test_user_mesh_tool_round_trip_keeps_vertices(tmp_path):
     tool = load_mesh(path)
     back = load_exported(export_tool(tool, tmp_path / "out"))
     assert back == tool
-    for a, b in zip(tool.parts, back.parts):
+    for a, b in zip(tool.parts, back.parts, strict=True):
         np.testing.assert_array_equal(a.vertices, b.vertices)
 
 

@@ -37,7 +37,7 @@ def main() -> None:
     env = KetoEnv(tasks[0], args.tools)
     stats: dict[str, dict[str, list]] = {t: {k: [] for k in ("g_role", "f_role", "g_t", "f_t", "cos", "toward")}
                                          for t in tasks}
-    for i, row in enumerate(rows):
+    for row in rows:
         env.reset(seed=row["seed"], options={"tool_index": row["tool_index"]})
         priv = env.privileged()
         geo = _Geometry(priv["tool"], priv["tool_position"], priv["tool_quaternion"])
@@ -68,7 +68,8 @@ def main() -> None:
             print(f"  {label:8s} on: {shares}; along the handle mean {t.mean():+.2f}, "
                   f"free-end quarter {100 * np.mean(t < -0.5):.0f}%, head-end quarter {100 * np.mean(t > 0.5):.0f}%")
         cos = np.array(s["cos"])
-        print(f"  effect   |cos| with the handle axis: median {np.median(cos):.2f}, along (>0.7) {100 * np.mean(cos > 0.7):.0f}%, "
+        print(f"  effect   |cos| with the handle axis: median {np.median(cos):.2f}, "
+              f"along (>0.7) {100 * np.mean(cos > 0.7):.0f}%, "
               f"across (<0.3) {100 * np.mean(cos < 0.3):.0f}%; toward the head side {100 * np.mean(s['toward']):.0f}%")
 
 

@@ -18,7 +18,7 @@ and on the 2-D silhouette (footprint) of the tool:
   meshes); nothing higher than the fingertips may lie under either finger footprint at the
   open width; the hand body (its underside 3.5 cm above the grasp frame, 0.212 m across the
   closing axis) must clear every point under it. Footprints are the measured AABBs of
-  ``measured-here.md`` section 8.0 (which already carry 3-4 mm of collision margin) grown by
+  ``docs/design-notes.md`` section 2 (which already carry 3-4 mm of collision margin) grown by
   :data:`SAFETY` for the gaps between the cloud's samples.
 * **Lever.** The estimated centre of mass (:func:`mass_centre`) may lie at most
   :data:`MAX_LEVER` from the grasp along the closing axis: the two finger contacts hold a

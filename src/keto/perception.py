@@ -245,7 +245,7 @@ def read_pcd(path: Path) -> np.ndarray:
         points = int(header["POINTS"][0]) if "POINTS" in header else \
             int(header["WIDTH"][0]) * int(header.get("HEIGHT", ["1"])[0])
         mode = header["DATA"][0].lower()
-        dtypes = [_PCD_TYPES[(t, s)] for t, s in zip(types, sizes)]
+        dtypes = [_PCD_TYPES[(t, s)] for t, s in zip(types, sizes, strict=False)]  # lengths are checked below
     except (KeyError, IndexError, ValueError) as err:
         raise KetoError(f"{path}: malformed PCD header ({type(err).__name__}: {err})") from None
     if not (len(fields) == len(sizes) == len(types) == len(counts)):
@@ -255,7 +255,7 @@ def read_pcd(path: Path) -> np.ndarray:
     body = data[position:]
     if mode == "ascii":
         columns, start = {}, 0
-        for name, count in zip(fields, counts):
+        for name, count in zip(fields, counts, strict=True):
             columns[name] = start
             start += count
         rows = [r for r in body.decode("ascii", errors="replace").splitlines() if r.strip()]
@@ -265,7 +265,7 @@ def read_pcd(path: Path) -> np.ndarray:
         return table[:, [columns[k] for k in "xyz"]]
     if mode == "binary":
         dtype = np.dtype([(name, "<" + dt, (count,)) if count > 1 else (name, "<" + dt)
-                          for name, dt, count in zip(fields, dtypes, counts)])
+                          for name, dt, count in zip(fields, dtypes, counts, strict=True)])
         if len(body) < points * dtype.itemsize:
             raise KetoError(f"{path}: the PCD file is truncated ({len(body)} bytes for {points} points "
                             f"of {dtype.itemsize} bytes)")

@@ -250,7 +250,7 @@ def predict(path: Path, options: Options) -> Prediction:
         h, w = capture.depth.shape
         record["keypoints"]["pixels"] = {n: keypoints_px[i].tolist() for i, n in enumerate(names)}
         record["image"] = {"width": w, "height": h, "intrinsics": dict(zip(("fx", "fy", "cx", "cy"),
-                                                                          capture.intrinsics.as_list())),
+                                                                          capture.intrinsics.as_list(), strict=True)),
                            "depth_scale": capture.depth_scale, "valid_pixels": int(len(capture.points)),
                            "rgb": str(Path(options.rgb).resolve()) if options.rgb is not None else None,
                            "pixel_convention": "u = column, v = row, pixel centres at integers"}

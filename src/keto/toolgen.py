@@ -357,13 +357,13 @@ def part_clouds(parts: Sequence[Part], rng: np.random.Generator, total: int = DE
     camera's uniform density)."""
     areas = np.array([ConvexHull(p.mesh().vertices[:, :2]).volume for p in parts])
     counts = np.maximum(16, np.round(total * areas / areas.sum()).astype(int))
-    return [PartCloud.of(p, int(n), rng) for p, n in zip(parts, counts)]
+    return [PartCloud.of(p, int(n), rng) for p, n in zip(parts, counts, strict=True)]
 
 
 def compose(parts: Sequence[Part], poses: np.ndarray, name: str, family: str, friction: float) -> Tool:
     """A tool of ``parts`` (at rest at the origin) moved to planar ``poses`` (P, 3): x, y, yaw."""
     placed = []
-    for part, (x, y, yaw) in zip(parts, np.asarray(poses, dtype=np.float64)):
+    for part, (x, y, yaw) in zip(parts, np.asarray(poses, dtype=np.float64), strict=True):
         base = Rotation.from_quat(part.quaternion).as_euler("zyx")[0]
         placed.append(place(part, float(x), float(y), float(base + yaw)))
     return Tool(name=name, family=family, parts=tuple(placed), friction=float(friction), kind=family)
@@ -690,7 +690,7 @@ def repair(clouds: Sequence[PartCloud], poses: np.ndarray, step: float = 0.002,
     parts = [c.part for c in clouds]
     poses = np.array(poses, dtype=np.float64)
     for j in range(1, len(clouds)):
-        def joined() -> bool:
+        def joined(j: int = j) -> bool:
             tool = compose(parts, poses, "check", "generated", 1.0)
             return any(overlap_depth(tool.parts[i], tool.parts[j]) >= CONNECTED_DEPTH for i in range(j))
 
@@ -1018,7 +1018,8 @@ def summarise(config: ToolGenConfig, records: dict[int, dict[str, Any]],
     for k in range(n):
         rec = records[k]
         entry = {key: rec[key] for key in ("index", "name", "folder", "control", "score_before", "score_after",
-                                          "keto_generated", "keto_random", "connected", "repaired", "random_connected", "seconds")}
+                                          "keto_generated", "keto_random", "connected", "repaired", "random_connected",
+                                          "seconds")}
         entry["parts"] = [p["shape"] for p in rec["parts"]]
         for arm in ARMS:
             results = [episodes[(arm, e * n + k)] for e in range(config.episodes_per_tool) if (arm, e * n + k) in episodes]
@@ -1028,7 +1029,7 @@ def summarise(config: ToolGenConfig, records: dict[int, dict[str, Any]],
             for r in results:
                 if r["failure"] is not None:
                     failures[arm][r["failure"]] = failures[arm].get(r["failure"], 0) + 1
-        for a, b in zip(entry["generated"]["success"], entry["random"]["success"]):
+        for a, b in zip(entry["generated"]["success"], entry["random"]["success"], strict=True):
             pairs["both" if a and b else "generated_only" if a else "random_only" if b else "neither"] += 1
         tools.append(entry)
     discordant = pairs["generated_only"] + pairs["random_only"]

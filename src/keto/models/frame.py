@@ -3,9 +3,10 @@
 A cloud is moved so that its centroid sits at the origin (in x and y; heights above the table
 are kept, they matter for grasping) and turned so that its principal axis in the plane lies
 along +x, the sign chosen so that the cloud's third moment along that axis is positive: the long
-thin tail of the distribution, such as a hammer's handle, points to +x and its head to -x. Predictions made in this frame are moved back with
-the inverse transform, so a tool that is shifted and turned on the table gets keypoints that are
-shifted and turned with it: the generator is invariant by construction, not by luck.
+thin tail of the distribution, such as a hammer's handle, points to +x and its head to -x.
+Predictions made in this frame are moved back with the inverse transform, so a tool that is
+shifted and turned on the table gets keypoints that are shifted and turned with it: the
+generator is invariant by construction, not by luck.
 
 For nearly symmetric tools the sign (and for round blobs the axis) is ill-defined; training adds a
 small random turn to every example so that the networks tolerate the frame's wobble there.

@@ -7,7 +7,7 @@ which side, which of two strike styles): the heuristic *proposes*, the trials de
 successful proposals are what the learned generator starts from. All randomness comes from the
 ``rng`` passed in, so a seed fixes the proposal.
 
-The authors' per-task variants (``authors-code.md`` section 5) are the starting point; two
+The authors' per-task variants (``docs/design-notes.md`` section 6) are the starting point; two
 changes are deliberate: the RANSAC here fits lines in the plane (a y-on-x regression, as in the
 original, fails on vertical tools), and the hammer rule also proposes strikes along the main
 part, because the Panda's grasp is weak against forces across the handle.

@@ -9,7 +9,7 @@ Per task (d is the handle axis pointing toward the head, a the handle axis):
 * **hammer**: grasp on the handle, clear of the head, near the tool's centre of mass; function
   point = the front-most point of the tool on the handle's line (the head's striking face);
   effect along d. The strike then goes along the handle, the grasp's strong direction: across
-  the handle the Panda's grasp gives way at about 1 Nm (``measured-here.md`` section 8.0).
+  the handle the Panda's grasp gives way at about 1 Nm (``docs/design-notes.md`` section 2).
 * **push**: the same grasp; function point = the middle of the head's outer face; effect along
   that face's normal, so the whole face sweeps the row.
 * **reach**: function point = the end of the handle with the longest free length; grasp as far

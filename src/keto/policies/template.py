@@ -7,7 +7,7 @@ with the same transform: rotated about the template's centroid, moved onto the t
 centroid. The grasp yaw turns with the rotation. Grasp selection and the action QP are the
 shared :class:`~keto.policies.base.KeypointPolicy` path, as for every keypoint policy.
 
-**Why a yaw search.** The authors' matcher (``authors-code.md`` section 8) only subtracts the
+**Why a yaw search.** The authors' matcher (``docs/design-notes.md`` section 7) only subtracts the
 two centroids. Every tool, in training and at test time alike, lies on the table at a yaw drawn
 uniformly from the circle, and the Chamfer distance between two unrotated clouds is dominated by
 how far apart their orientations are: a 20 cm hammer turned by 90 degrees is several centimetres

@@ -4,10 +4,10 @@ Motions are planned before they run: each straight line is cut into control poin
 kinematics is solved for every point on a separate kinematics-only PyBullet client (so planning
 never disturbs the world), and forward kinematics checks the residual. A point that misses by
 more than ``IK_TOLERANCE`` rejects the motion with a reason; PyBullet's IK otherwise fails
-silently near the edge of the workspace (``measured-here.md`` section 7).
+silently near the edge of the workspace (``docs/design-notes.md`` section 1).
 
 The two fingers are tied by a gear constraint: without it the grasp slides 1-2 cm along the
-closing axis during any motion (``measured-here.md`` section 3).
+closing axis during any motion (``docs/design-notes.md`` section 1).
 """
 
 from __future__ import annotations
@@ -69,7 +69,8 @@ class Kinematics:
                                 flags=p.URDF_IGNORE_VISUAL_SHAPES, physicsClientId=self.client)
 
     def set(self, q: np.ndarray) -> None:
-        for j, value in zip(ARM_JOINTS, q):
+        # IK returns every movable joint (arm, then fingers); the arm's come first
+        for j, value in zip(ARM_JOINTS, q, strict=False):
             p.resetJointState(self.robot, j, float(value), physicsClientId=self.client)
 
     def fk(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -176,7 +177,7 @@ class Panda:
     # -- state ----------------------------------------------------------------------------------
     def reset_joints(self, q: np.ndarray, finger: float = FINGER_OPEN) -> None:
         """Teleport the arm (only for free-space set-up moves, never during contact)."""
-        for j, value in zip(ARM_JOINTS, q):
+        for j, value in zip(ARM_JOINTS, q, strict=False):  # q may also hold the finger joints
             p.resetJointState(self.body, j, float(value), physicsClientId=self.sim.client)
         for j in FINGER_JOINTS:
             p.resetJointState(self.body, j, finger, physicsClientId=self.sim.client)

@@ -107,7 +107,7 @@ def tool_urdf(tool: Tool, mesh_files: Sequence[str]) -> str:
     ET.SubElement(inertial, "inertia", ixx=_num(i[0, 0]), ixy=_num(i[0, 1]), ixz=_num(i[0, 2]),
                   iyy=_num(i[1, 1]), iyz=_num(i[1, 2]), izz=_num(i[2, 2]))
 
-    for index, (part, mesh_file) in enumerate(zip(tool.parts, mesh_files)):
+    for index, (part, mesh_file) in enumerate(zip(tool.parts, mesh_files, strict=True)):
         rpy = _rpy(part.quaternion)
         visual = ET.SubElement(link, "visual", name=f"part_{index:02d}")
         _origin(visual, part.position, rpy)
@@ -168,7 +168,7 @@ def export_tool(tool: Tool, folder: Path) -> Path:
     for stale in target.glob("part_*.obj"):
         if stale.name not in mesh_files:
             stale.unlink()
-    for part, mesh_file in zip(tool.parts, mesh_files):
+    for part, mesh_file in zip(tool.parts, mesh_files, strict=True):
         write_obj(part.local_mesh(), target / mesh_file)
 
     (target / URDF_NAME).write_text(tool_urdf(tool, mesh_files), encoding="utf-8")
@@ -182,7 +182,7 @@ def export_tool(tool: Tool, folder: Path) -> Path:
         "friction": float(tool.friction),
         "urdf": URDF_NAME,
         "mass": float(tool.mass),
-        "parts": [_part_record(p, f) for p, f in zip(tool.parts, mesh_files)],
+        "parts": [_part_record(p, f) for p, f in zip(tool.parts, mesh_files, strict=True)],
     }
     (target / MANIFEST_NAME).write_text(_json_text(manifest, "parts"), encoding="utf-8")
     return target
@@ -339,7 +339,7 @@ def export_set(tools: Iterable[Tool], out: Path, progress: bool = True) -> list[
     index = {
         "format": INDEX_FORMAT,
         "keto_version": __version__,
-        "tools": [{"name": t.name, "folder": f.name} for t, f in zip(tools, folders)],
+        "tools": [{"name": t.name, "folder": f.name} for t, f in zip(tools, folders, strict=True)],
     }
     (out / INDEX_NAME).write_text(_json_text(index, "tools"), encoding="utf-8")
     return folders

@@ -285,7 +285,7 @@ def load_mesh(path: Path, *, mass: float = 0.3) -> Tool:
     shift = np.array([-(low[0] + high[0]) / 2, -(low[1] + high[1]) / 2, -low[2]])
     volumes = np.array([h.volume for h in hulls])
     parts = []
-    for h, volume in zip(hulls, volumes):
+    for h, volume in zip(hulls, volumes, strict=True):
         vertices = np.asarray(h.vertices, dtype=float) + shift
         size = tuple(float(v) for v in vertices.max(0) - vertices.min(0))
         parts.append(Part(shape="mesh", size=size, position=(0.0, 0.0, 0.0), quaternion=(0.0, 0.0, 0.0, 1.0),

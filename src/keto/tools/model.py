@@ -87,7 +87,8 @@ class Part:
             return trimesh.convex.convex_hull(np.asarray(self.vertices, dtype=float))
         if self.shape == "capsule":
             radius = dy / 2
-            mesh = trimesh.creation.capsule(height=max(length - dy, 1e-4), radius=radius, count=[ROUND_SECTIONS, ROUND_SECTIONS // 2])
+            mesh = trimesh.creation.capsule(height=max(length - dy, 1e-4), radius=radius,
+                                            count=[ROUND_SECTIONS, ROUND_SECTIONS // 2])
             # trimesh builds capsules along z, centred at the origin
             mesh.apply_transform(_z_to_x())
             return mesh
@@ -174,7 +175,7 @@ class Tool:
         total = 0.0
         first = np.zeros(3)
         second = np.zeros((3, 3))
-        for part, mesh in zip(self.parts, self.meshes):
+        for part, mesh in zip(self.parts, self.meshes, strict=True):
             mesh = mesh.copy()
             mesh.density = part.mass / mesh.volume
             com = mesh.center_mass
@@ -201,13 +202,13 @@ class Tool:
 
         Sampled per part in proportion to its area; deterministic for a given ``rng`` state.
         """
-        chosen = [m for p, m in zip(self.parts, self.meshes) if role is None or p.role == role]
+        chosen = [m for p, m in zip(self.parts, self.meshes, strict=True) if role is None or p.role == role]
         if not chosen:
             raise ValueError(f"tool {self.name!r} has no part with role {role!r}")
         areas = np.array([m.area for m in chosen])
         counts = rng.multinomial(count, areas / areas.sum())
         out = []
-        for mesh, n in zip(chosen, counts):
+        for mesh, n in zip(chosen, counts, strict=True):
             if n == 0:
                 continue
             tri = mesh.triangles[rng.choice(len(mesh.faces), size=n, p=mesh.area_faces / mesh.area)]

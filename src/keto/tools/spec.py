@@ -18,6 +18,7 @@ raise :class:`KetoError` with a one-line message, for the CLI to print.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import os
 import xml.etree.ElementTree as ET
 from collections.abc import Iterable
@@ -139,7 +140,7 @@ def resolve_tools(spec: str | os.PathLike[str]) -> tuple[Tool, ...]:
         raise KetoError(f"{path}: no tools found (expected .urdf, .obj or .stl files, "
                         "or subfolders holding one tool each)")
     found.sort(key=lambda t: t.name)
-    for a, b in zip(found, found[1:]):
+    for a, b in itertools.pairwise(found):
         if a.name == b.name:
             raise KetoError(f"{path}: two tools are named {a.name!r}; rename one of the files")
     return tuple(found)
@@ -227,7 +228,7 @@ def describe_tools(tools: Iterable[Tool]) -> str:
     widths = [max(len(r[i]) for r in [header, *rows]) for i in range(len(header))]
 
     def line(row: tuple[str, ...]) -> str:
-        cells = [c.rjust(w) if i in right else c.ljust(w) for i, (c, w) in enumerate(zip(row, widths))]
+        cells = [c.rjust(w) if i in right else c.ljust(w) for i, (c, w) in enumerate(zip(row, widths, strict=True))]
         return "  ".join(cells).rstrip()
 
     out = [line(header), line(tuple("-" * w for w in widths)), *(line(r) for r in rows)]
