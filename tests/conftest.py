@@ -86,7 +86,8 @@ class ToyLearned(Method):
     def _fit(self, task, folders, budget):
         from keto.data.store import open_dataset
 
-        return {"task": task, "trials": sum(len(open_dataset(f)) for f in folders), "iterations": budget.iterations}
+        return {"task": task, "trials": sum(len(open_dataset(f)) for f in folders), "iterations": budget.iterations,
+                "warm_start": budget.warm_start}
 
     def fit(self, task, folders, out, budget, progress=True):
         path = self.checkpoint_of(out)

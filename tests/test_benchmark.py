@@ -2,7 +2,6 @@
 loops, the shared-data ablation, provenance, --verify, a plug-in method)."""
 
 import json
-import os
 import shutil
 
 import pytest
@@ -352,74 +351,29 @@ def test_verify_refuses_a_folder_without_records_or_with_a_missing_checkpoint(ti
     assert "--verify K" in one_error_line(capsys)
 
 
-TOY = '''
-"""A method that lives outside keto: the heuristic's keypoints, and a "fit" that counts trials."""
-import json
-from pathlib import Path
-
-from keto.methods.base import Method
 
 
-class Toy(Method):
-    name = "toy"
-    label = "Toy method"
-    colour = "tab:purple"
-    trains = True
-    keypoints = True
-
-    def policy(self, task, checkpoint=None, explore=0.0):
-        from keto.policies.heuristic import HeuristicPolicy
-
-        return HeuristicPolicy(task)
-
-    def checkpoint_of(self, out):
-        return Path(out) / "toy.json"
-
-    def _trials(self, folders):
-        from keto.data.store import open_dataset
-
-        return sum(len(open_dataset(f)) for f in folders)
-
-    def fit(self, task, folders, out, budget, progress=True):
-        Path(out).mkdir(parents=True, exist_ok=True)
-        fit = {"task": task, "trials": self._trials(folders), "iterations": budget.iterations,
-               "warm_start": budget.warm_start}
-        self.checkpoint_of(out).write_text(json.dumps(fit))
-        return self.checkpoint_of(out)
-
-    def is_current(self, task, folders, out, budget):
-        path = self.checkpoint_of(out)
-        return path.is_file() and json.loads(path.read_text())["trials"] == self._trials(folders)
-'''
-
-
-def test_a_plugin_method_runs_through_the_benchmark(tmp_path, monkeypatch, capsys):
-    plugins = tmp_path / "plugins"
-    plugins.mkdir()
-    (plugins / "toy_method.py").write_text(TOY)
-    monkeypatch.syspath_prepend(str(plugins))
-    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(plugins), os.environ.get("PYTHONPATH", "")]))
-    monkeypatch.setenv("KETO_METHODS", "toy_method:Toy")
+def test_a_plugin_method_runs_through_the_benchmark(toy_methods, tmp_path, capsys):
     out = tmp_path / "bm"
-    assert main(["benchmark", "--tasks", "reach", "--families", "other", "--methods", "heuristic,template,toy",
-                 "--baseline", "toy", "--data", "own", "--no-confusion", "--episodes", "2", "--workers", "1",
+    assert main(["benchmark", "--tasks", "reach", "--families", "other", "--methods", "heuristic,template,toy-learned",
+                 "--baseline", "toy-learned", "--data", "own", "--no-confusion", "--episodes", "2", "--workers", "1",
                  "--rounds", "2", "--episodes-per-round", "4", "--iterations", "4", "--round-eval-episodes", "1",
                  "--quiet", "--out", str(out)]) == 0
-    assert "toy against the others" in capsys.readouterr().out
+    assert "toy-learned against the others" in capsys.readouterr().out
     doc = json.loads((out / "results.json").read_text())
-    assert [(c["method"], c["n"]) for c in doc["cells"]] == [("heuristic", 2), ("template", 2), ("toy", 2)]
+    assert [(c["method"], c["n"]) for c in doc["cells"]] == [("heuristic", 2), ("template", 2), ("toy-learned", 2)]
     assert [c["baseline"] for c in doc["comparisons"]] == ["heuristic", "template"]
     runs = out / "train" / "reach-all"
     # own data: one shared heuristic round 0, then each learner collects round 1 with its own checkpoint
-    # (the toy in spawned collector processes) and refits on all of its own trials with the same budget
+    # (the toy's module reaches spawned collector processes) and refits on all of its own trials with the same budget
     assert {_policy_of(runs / "data" / f"round-0-{f}") for f in ("hammer", "other")} == {"heuristic"}
-    for m in ("template", "toy"):
+    for m in ("template", "toy-learned"):
         assert {_policy_of(runs / m / "data" / f"round-1-{f}") for f in ("hammer", "other")} == {m}
         assert [p["iterations"] for p in doc["training"][f"reach-all/{m}"]["curve"]] == [4, 6]
-    fits = [json.loads((runs / "toy" / f"model-{r}" / "toy.json").read_text()) for r in (0, 1)]
+    fits = [json.loads((runs / "toy-learned" / f"model-{r}" / "toy.json").read_text()) for r in (0, 1)]
     assert [(f["trials"], f["iterations"]) for f in fits] == [(4, 4), (8, 6)]
     assert fits[1]["warm_start"].endswith("model-0/toy.json")
-    assert "Toy method" in (out / "report.md").read_text()
+    assert "Toy (learned)" in (out / "report.md").read_text()
     assert main(["benchmark", "--verify", "2", str(out)]) == 0
 
 

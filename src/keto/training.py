@@ -105,19 +105,11 @@ class TrialData:
 
 def load_trials(folders: list[Path]) -> TrialData:
     """All labelled trials of the given ``keto collect`` dataset folders, as training data."""
-    from keto.data.store import open_dataset
+    from keto.data.store import stack_arrays
 
     fields = ("points", "keypoints", "success", "failure")
-    parts: dict[str, list[np.ndarray]] = {k: [] for k in fields}
-    for folder in folders:
-        arrays = open_dataset(folder).arrays(fields)
-        if len(arrays["points"]) == 0:
-            continue
-        for k in fields:
-            parts[k].append(arrays[k])
-    if not parts["points"]:
-        raise KetoError(f"no trials in {', '.join(map(str, folders))}")
-    return TrialData.from_arrays(*(np.concatenate(parts[k]) for k in fields))
+    arrays, _ = stack_arrays(folders, fields)
+    return TrialData.from_arrays(*(arrays[k] for k in fields))
 
 
 def _rotate(points: torch.Tensor, triples: torch.Tensor, angle: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

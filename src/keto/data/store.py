@@ -637,6 +637,24 @@ def open_dataset(root: str | os.PathLike[str], verify: str = "changed") -> Datas
     return Dataset(Path(root), verify=verify)
 
 
+def stack_arrays(folders: Sequence[str | os.PathLike[str]], fields: Sequence[str]) -> tuple[dict[str, np.ndarray], list[int]]:
+    """``fields`` of every episode of the dataset ``folders``, concatenated in folder order, and
+    how many episodes each folder gave: what every learner reads its trials with. A folder that
+    is not a dataset, or no episode at all, is a one-line :class:`KetoError`."""
+    parts: dict[str, list[np.ndarray]] = {name: [] for name in fields}
+    episodes = []
+    for folder in folders:
+        if not (Path(folder) / META_NAME).is_file():
+            raise KetoError(f"{folder} is not a keto dataset folder (no {META_NAME})")
+        arrays = open_dataset(folder).arrays(tuple(fields))
+        episodes.append(len(arrays[fields[0]]))
+        for name in fields:
+            parts[name].append(arrays[name])
+    if not any(episodes):
+        raise KetoError(f"no trials in {', '.join(map(str, folders)) or 'no folders'}")
+    return {name: np.concatenate(parts[name]) for name in fields}, episodes
+
+
 def format_info(info: dict[str, Any]) -> str:
     """The ``keto dataset info`` text."""
     n = info["episodes"]

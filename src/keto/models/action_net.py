@@ -249,16 +249,8 @@ class ActionTrainer(Trainer):
 
 def load_action_trials(folders: list[Path]) -> ActionData:
     """All labelled trials of the given ``keto collect`` dataset folders, as End-to-End training data."""
-    from keto.data.store import open_dataset
+    from keto.data.store import stack_arrays
 
     fields = ("points", "action", "target", "receiver", "success", "failure")
-    parts: dict[str, list[np.ndarray]] = {k: [] for k in fields}
-    for folder in folders:
-        arrays = open_dataset(folder).arrays()
-        if len(arrays["seed"]) == 0:
-            continue
-        for k in fields:
-            parts[k].append(arrays[k])
-    if not parts["points"]:
-        raise KetoError(f"no trials in {', '.join(map(str, folders))}")
-    return ActionData.from_arrays(*(np.concatenate(parts[k]) for k in fields))
+    arrays, _ = stack_arrays(folders, fields)
+    return ActionData.from_arrays(*(arrays[k] for k in fields))

@@ -244,24 +244,11 @@ class TemplateLibrary:
                       rng: np.random.Generator | int | None = None,
                       points_per_template: int = POINTS_PER_TEMPLATE) -> TemplateLibrary:
         """Templates from the successful trials of :mod:`keto.data` dataset folders (all of one task)."""
-        from keto.data.store import open_dataset
+        from keto.data.store import stack_arrays
 
         folders = [Path(f) for f in folders]
         fields = ("points", "keypoints", "success", "grasp", "tool", "task")
-        parts: dict[str, list[np.ndarray]] = {name: [] for name in fields}
-        episodes = []
-        for folder in folders:
-            if not (folder / "dataset.json").is_file():
-                raise KetoError(f"{folder} is not a keto dataset folder (no dataset.json)")
-            arrays = open_dataset(folder).arrays(fields)
-            episodes.append(len(arrays["points"]))
-            if len(arrays["points"]) == 0:
-                continue
-            for name in fields:
-                parts[name].append(arrays[name])
-        if not parts["points"]:
-            raise KetoError(f"no trials in {', '.join(map(str, folders)) or 'no folders'}")
-        stacked = {name: np.concatenate(parts[name]) for name in fields}
+        stacked, episodes = stack_arrays(folders, fields)
         tasks = sorted(set(stacked["task"].tolist()))
         if len(tasks) != 1:
             raise KetoError(f"template datasets mix tasks {', '.join(tasks)}; use one task's datasets")
