@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -240,3 +241,19 @@ def test_end_to_end_executes_a_grasp_candidate_and_raw_the_decoded_grasp(fitted,
     np.testing.assert_array_equal(snapped[:4], select_grasp(candidates, decoded[:3])[0])
     assert not any(np.array_equal(raw[:4], pose) for pose in candidates.poses)
     np.testing.assert_allclose(_tool_motion(snapped), _tool_motion(decoded), atol=1e-9)
+
+
+def test_every_method_file_is_one_registry_line():
+    """Adding a method is its file plus one line in BUILTIN: every method module is listed exactly
+    once, and every line names a class of its own module."""
+    import keto.methods as registry
+    from keto.methods import BUILTIN
+
+    folder = Path(registry.__file__).parent
+    helpers = {"__init__", "base", "networks"}
+    files = {p.stem for p in folder.glob("*.py")} - helpers
+    listed = [spec.partition(":")[0].rpartition(".")[2] for spec in BUILTIN]
+    assert sorted(listed) == sorted(files)
+    assert len(set(listed)) == len(listed)
+    for spec, method in zip(BUILTIN, registry.methods(), strict=False):
+        assert type(method).__module__ == spec.partition(":")[0]

@@ -45,28 +45,21 @@ from typing import TYPE_CHECKING
 
 from keto.errors import KetoError
 from keto.methods.base import Budget, Method
-from keto.methods.end_to_end import EndToEnd
-from keto.methods.end_to_end_raw import EndToEndRaw
-from keto.methods.heuristic import Heuristic
-from keto.methods.keto import Keto
-from keto.methods.noop import Noop
-from keto.methods.oracle import Oracle
-from keto.methods.random import Random
-from keto.methods.template import Template
 
 if TYPE_CHECKING:
     from keto.policies.base import Policy
 
-#: the built-in methods, in the order keto lists them
-BUILTIN: tuple[Method, ...] = (
-    Noop(),
-    Random(),
-    Heuristic(),
-    Oracle(),
-    Keto(),
-    Template(),
-    EndToEnd(),
-    EndToEndRaw(),
+#: the built-in methods as ``module:class``, in the order keto lists them (loaded like plug-ins,
+#: so a new method is its file plus one line here)
+BUILTIN: tuple[str, ...] = (
+    "keto.methods.noop:Noop",
+    "keto.methods.random:Random",
+    "keto.methods.heuristic:Heuristic",
+    "keto.methods.oracle:Oracle",
+    "keto.methods.keto:Keto",
+    "keto.methods.template:Template",
+    "keto.methods.end_to_end:EndToEnd",
+    "keto.methods.end_to_end_raw:EndToEndRaw",
 )
 
 #: the entry-point group plug-in distributions register methods in
@@ -78,7 +71,7 @@ ENV_VAR = "KETO_METHODS"
 def methods() -> tuple[Method, ...]:
     """Every known method: the built-ins, then entry-point plug-ins (by name), then those of
     ``KETO_METHODS`` (in its order)."""
-    found = list(BUILTIN)
+    found = list(_builtin_methods())
     taken = {m.name: "keto" for m in found}
     for origin, method in _entry_point_methods() + _env_methods(os.environ.get(ENV_VAR, "")):
         if method.name in taken:
@@ -144,6 +137,11 @@ def _load(spec: str, origin: str) -> Method:
             raise KetoError(f"plug-in method {origin}: {module_name} has no {attr}")
         value = getattr(value, part)
     return _check(value, origin)
+
+
+@cache
+def _builtin_methods() -> tuple[Method, ...]:
+    return tuple(_load(spec, f"built-in {spec}") for spec in BUILTIN)
 
 
 @cache
