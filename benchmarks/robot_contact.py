@@ -21,6 +21,8 @@ from collections import Counter
 from pathlib import Path
 from typing import Any
 
+from keto.benchmark import tool_touched_every_moved_object
+
 #: failures the rules add; an episode failing with one of these may have reached its goal
 RULE_FAILURES = ("robot_contact", "object_toppled")
 
@@ -33,8 +35,7 @@ def summarise(result: dict[str, Any]) -> dict[str, Any]:
     robot_touched = [r for r in lax if any(n > 0 for n in r.get("robot_contact_steps", [])) or r.get("contact_body")]
     now_fail = Counter(r["failure"] for r in lax if not r["success"])
     successes = [r for r in records if r["success"]]
-    tool_only = [r for r in successes
-                 if all(t > 0 for t, m in zip(r["tool_contact_steps"], r["object_moved"], strict=True) if m > 0.005)]
+    tool_only = [r for r in successes if tool_touched_every_moved_object(r)]
     return {
         "task": result["task"], "policy": result["policy"], "tools": result["tools"], "episodes": len(records),
         "successes": len(successes),
