@@ -50,6 +50,9 @@ class Sim:
         #: run after every step: they see the contacts that step produced
         self.after_step_callbacks: list[Callable[[], None]] = []
         self.steps = 0
+        #: physics steps since the last reset per (timestep, solver iterations): what a bare
+        #: stepping loop must repeat to be the episode's physics floor (``keto bench``)
+        self.step_counts: dict[tuple[float, int], int] = defaultdict(int)
         self.timings: dict[str, float] = defaultdict(float)
         self.base_settings = (timestep, solver_iterations)
         self.reset()
@@ -65,6 +68,7 @@ class Sim:
         self.step_callbacks.clear()
         self.after_step_callbacks.clear()
         self.steps = 0
+        self.step_counts.clear()
 
     def configure(self, timestep: float, solver_iterations: int) -> None:
         self.timestep = timestep
@@ -160,9 +164,23 @@ class Sim:
                     callback()
                 monitors += time.perf_counter() - begin
         self.steps += count
+        self.step_counts[(self.timestep, self.solver_iterations)] += count
         self.timings["physics"] += time.perf_counter() - start - monitors
         if monitors:
             self.timings["monitors"] += monitors
+
+    def bare_steps(self, counts: dict[tuple[float, int], int]) -> float:
+        """Seconds that ``counts`` physics steps take with nothing else: no callbacks, no control,
+        no rendering, at each count's own settings (restored afterwards)."""
+        saved = (self.timestep, self.solver_iterations)
+        start = time.perf_counter()
+        for (timestep, iterations), count in counts.items():
+            self.configure(timestep, iterations)
+            for _ in range(count):
+                p.stepSimulation(physicsClientId=self.client)
+        seconds = time.perf_counter() - start
+        self.configure(*saved)
+        return seconds
 
     @contextlib.contextmanager
     def timed(self, key: str) -> Iterator[None]:
