@@ -49,7 +49,6 @@ class Sim:
         self.step_callbacks: list[Callable[[], None]] = []
         #: run after every step: they see the contacts that step produced
         self.after_step_callbacks: list[Callable[[], None]] = []
-        self.steps = 0
         #: physics steps since the last reset per (timestep, solver iterations): what a bare
         #: stepping loop must repeat to be the episode's physics floor (``keto bench``)
         self.step_counts: dict[tuple[float, int], int] = defaultdict(int)
@@ -67,7 +66,6 @@ class Sim:
         self.bodies.clear()
         self.step_callbacks.clear()
         self.after_step_callbacks.clear()
-        self.steps = 0
         self.step_counts.clear()
 
     def configure(self, timestep: float, solver_iterations: int) -> None:
@@ -163,11 +161,15 @@ class Sim:
                 for callback in self.after_step_callbacks:
                     callback()
                 monitors += time.perf_counter() - begin
-        self.steps += count
         self.step_counts[(self.timestep, self.solver_iterations)] += count
         self.timings["physics"] += time.perf_counter() - start - monitors
         if monitors:
             self.timings["monitors"] += monitors
+
+    @property
+    def steps(self) -> int:
+        """Physics steps since the last reset."""
+        return sum(self.step_counts.values())
 
     def bare_steps(self, counts: dict[tuple[float, int], int]) -> float:
         """Seconds that ``counts`` physics steps take with nothing else: no callbacks, no control,
