@@ -55,6 +55,7 @@ import numpy as np
 
 from keto import __version__
 from keto.errors import KetoError
+from keto.provenance import StageTimes
 from keto.selfsup import FAMILIES, SelfSupConfig
 from keto.stats import holm, wilson_interval
 
@@ -438,8 +439,7 @@ class Benchmark:
         cfg.validate()
         self.cfg, self.command, self.progress, self.log = cfg, command, progress, log
         self.out = Path(cfg.out)
-        self.timings_path = self.out / "timings.json"
-        self.timings: dict[str, float] = {}
+        self.stages: StageTimes | None = None  # OUT/timings.json, opened by run()
         self.done_here: dict[str, float] = {}  # what this invocation did, and how long it took
 
     def run(self) -> dict[str, Any]:
@@ -447,8 +447,7 @@ class Benchmark:
         from keto.provenance import git_state, machine, versions
 
         self.out.mkdir(parents=True, exist_ok=True)
-        if self.timings_path.exists():
-            self.timings = json.loads(self.timings_path.read_text())
+        self.stages = StageTimes(self.out / "timings.json")
         begun = time.perf_counter()
         invocation = {"command": self.command, "argv": list(sys.argv), **git_state(), "machine": machine(),
                       "versions": versions(), "started": _now(), "finished": None, "stages": self.done_here}
@@ -478,7 +477,7 @@ class Benchmark:
             "keto_version": __version__, "command": self.command, "config": _config_dict(self.cfg),
             "provenance": {k: invocation[k] for k in ("commit", "dirty", "machine", "versions", "argv")},
             "versions": invocation["versions"], "started": invocation["started"], "finished": invocation["finished"],
-            "invocations": invocations, "timings": self.timings, "cells": results,
+            "invocations": invocations, "timings": self.stages.seconds, "cells": results,
             "comparisons": comparisons(results, "main", self.cfg.baseline),
             "shared_comparisons": comparisons(results, "shared", self.cfg.baseline),
             "confusion_comparisons": comparisons(results, "confusion", self.cfg.baseline),
@@ -512,11 +511,8 @@ class Benchmark:
         return value
 
     def _add_time(self, key: str, seconds: float) -> None:
-        self.timings[key] = self.timings.get(key, 0.0) + seconds
+        self.stages.add(key, seconds)
         self.done_here[key] = self.done_here.get(key, 0.0) + seconds
-        tmp = self.timings_path.with_name("timings.json.tmp")
-        tmp.write_text(json.dumps(self.timings, indent=2, sort_keys=True) + "\n")
-        os.replace(tmp, self.timings_path)
 
     # -- training -------------------------------------------------------------------------------
     def _train(self, task: str, train_set: str) -> dict[str, str]:
@@ -534,9 +530,9 @@ class Benchmark:
         for method in loops:
             ss = self.cfg.selfsup(task, train_set, method)
             timings = Path(ss.out) / "timings.json"
-            before = _seconds(timings)
+            before = StageTimes(timings).total
             run_selfsup(ss, progress=self.progress)
-            spent = _seconds(timings) - before  # the loop times the steps it did itself
+            spent = StageTimes(timings).total - before  # the loop times the steps it did itself
             if spent > 0:
                 self._add_time(f"{prefix}/{method}", spent)
             models[method] = str(_method(method).checkpoint_of(ss.model_dir(ss.rounds - 1)))
@@ -583,10 +579,6 @@ class Benchmark:
 
 def _now() -> str:
     return datetime.now(timezone.utc).isoformat(timespec="seconds")
-
-
-def _seconds(path: Path) -> float:
-    return float(sum(json.loads(path.read_text()).values())) if path.exists() else 0.0
 
 
 def _load_invocations(out: Path) -> list[dict[str, Any]]:

@@ -13,9 +13,39 @@ import json
 import os
 import platform
 import subprocess
+import time
 from importlib import metadata
 from pathlib import Path
 from typing import Any
+
+
+class StageTimes:
+    """Seconds per stage that a resumable run actually spent, kept in a JSON file across its
+    invocations (a reused stage adds nothing: only work done is timed, never taken from file
+    dates)."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = Path(path)
+        self.seconds: dict[str, float] = json.loads(self.path.read_text()) if self.path.exists() else {}
+
+    @property
+    def total(self) -> float:
+        return float(sum(self.seconds.values()))
+
+    def add(self, key: str, seconds: float) -> None:
+        """Add ``seconds`` under ``key`` and write the file atomically."""
+        self.seconds[key] = self.seconds.get(key, 0.0) + seconds
+        tmp = self.path.with_name(self.path.name + ".tmp")
+        tmp.write_text(json.dumps(self.seconds, indent=2, sort_keys=True) + "\n")
+        os.replace(tmp, self.path)
+
+    def __call__(self, key: str, fn: Any) -> Any:
+        """Run ``fn`` and add the time it took under ``key``."""
+        start = time.perf_counter()
+        value = fn()
+        self.add(key, time.perf_counter() - start)
+        return value
+
 
 #: the packages whose versions decide the numbers
 PACKAGES = ("numpy", "scipy", "torch", "pybullet", "gymnasium", "clarabel", "trimesh", "h5py", "safetensors")

@@ -27,8 +27,6 @@ Every step is skipped when its output is complete, so a stopped loop resumes whe
 from __future__ import annotations
 
 import json
-import os
-import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -36,6 +34,7 @@ from typing import Any
 import numpy as np
 
 from keto.errors import KetoError
+from keto.provenance import StageTimes
 
 FAMILIES = ("hammer", "other")
 ROUND_SEED = 100_000  # seeds of round r start at seed + r * ROUND_SEED: no trial is repeated
@@ -163,23 +162,6 @@ def validate(cfg: SelfSupConfig):
     return method
 
 
-class _Timer:
-    """Seconds of the steps a run actually did, kept in ``timings.json`` across resumed runs."""
-
-    def __init__(self, path: Path) -> None:
-        self.path = path
-        self.seconds: dict[str, float] = json.loads(path.read_text()) if path.exists() else {}
-
-    def __call__(self, key: str, fn):
-        start = time.perf_counter()
-        value = fn()
-        self.seconds[key] = self.seconds.get(key, 0.0) + time.perf_counter() - start
-        tmp = self.path.with_name(self.path.name + ".tmp")
-        tmp.write_text(json.dumps(self.seconds, indent=2, sort_keys=True) + "\n")
-        os.replace(tmp, self.path)
-        return value
-
-
 def collect_round(cfg: SelfSupConfig, r: int, checkpoint: str | None, progress: bool = True,
                   timer: Any = None) -> None:
     """Collect round ``r`` on every train family where it is not complete yet (round 0: the
@@ -213,7 +195,7 @@ def run_selfsup(cfg: SelfSupConfig, progress: bool = True) -> dict[str, Any]:
     if saved.exists() and _identity(json.loads(saved.read_text())) != cfg.identity():
         raise KetoError(f"{out} holds a self-supervised run with other settings; use another --out")
     saved.write_text(json.dumps(cfg.to_dict(), indent=2) + "\n")
-    timer = _Timer(out / "timings.json")
+    timer = StageTimes(out / "timings.json")
     curve: list[dict[str, Any]] = []
     checkpoint: str | None = None
     for r in range(cfg.rounds):
@@ -233,7 +215,7 @@ def run_selfsup(cfg: SelfSupConfig, progress: bool = True) -> dict[str, Any]:
     return {"task": cfg.task, "method": cfg.method, "tools": "val", "rounds": curve}
 
 
-def _validation(cfg: SelfSupConfig, r: int, family: str, checkpoint: str, progress: bool, timer: _Timer) -> dict:
+def _validation(cfg: SelfSupConfig, r: int, family: str, checkpoint: str, progress: bool, timer: StageTimes) -> dict:
     """Checkpoint ``r`` on val/``family``, reused only when it evaluated this very checkpoint."""
     from keto.evaluation import EvalConfig, run, write_json
     from keto.provenance import digest_path
