@@ -453,9 +453,8 @@ def _cmd_collect(args: argparse.Namespace) -> int:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
-    from keto.selfsup import load_trials
     from keto.tasks import TASKS
-    from keto.training import TrainConfig, Trainer
+    from keto.training import TrainConfig, Trainer, load_trials
 
     if args.task not in TASKS:
         raise KetoError(f"unknown task {args.task!r} (expected one of {', '.join(TASKS)})")

@@ -120,14 +120,6 @@ def _identity(saved: dict[str, Any]) -> dict[str, Any]:
     return ident
 
 
-def load_trials(folders: list[Path]):
-    """All labelled trials of the given dataset folders, as keypoint training data (see
-    :func:`keto.training.load_trials`; kept here for callers of the loop's module)."""
-    from keto.training import load_trials as load
-
-    return load(folders)
-
-
 def complete(folder: Path, episodes: int) -> bool:
     """Whether the dataset ``folder`` holds at least ``episodes`` episodes."""
     if not Path(folder).exists():
